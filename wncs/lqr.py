@@ -10,10 +10,6 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 
-class NotConverged(RuntimeError):
-    """The modified-LQR recursion did not reach its tolerance."""
-
-
 def dlqr(A, B, Q, R, beta: float):
     """Discounted LQR: S = DARE(√β A, √β B, Q, R), u = −F x̂.
 

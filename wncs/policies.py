@@ -339,14 +339,14 @@ def make_policy(name: str, scenario: Scenario, loss_rates: dict | None = None) -
     sol = modified_lqr(sc.A, sc.B, sc.Q, sc.R, sc.beta, E)
     info = {"loss_rates": E.tolist(), "converged": sol.converged, "iterations": sol.iterations}
     if not sol.converged:
-        raise NotConvergedPolicy(name, info)
+        raise NotConvergedError(name, info)
     if ctrl_name == "modified_lqr":
         return Policy(name, sc, scheduler, LinearController(sol.F), info=info)
     gain = SubsetGain(sc.A, sc.B, sc.R, sol.S, sc.beta)
     return Policy(name, sc, scheduler, SubsetController(gain), info=info)
 
 
-class NotConvergedPolicy(PolicyError):
+class NotConvergedError(PolicyError):
     """A loss-aware controller whose design recursion did not converge."""
 
     def __init__(self, name, info):
@@ -366,3 +366,49 @@ def _loss_rates_for(sched_name, loss_rates, sc):
     if E.shape != (sc.N,) or np.any((E < 0) | (E > 1)):
         raise PolicyError(f"loss rates for '{sched_name}' must be N = {sc.N} numbers in [0, 1]")
     return E
+
+
+# --------------------------------------------------------------------------- actor outputs
+
+KNOWLEDGE = ("success", "gain", "log-gain", "none")
+
+
+def knowledge(kind: str, scenario: Scenario, csi):
+    """κ(G) of the knowledge-assisted embedding, float64 (B, M+N, L).
+
+    ``success``: 1 − ε(γ) (default); ``gain``: the raw gain; ``log-gain``:
+    log10 g + 11 (positive for the shipped gain range); ``none``: ones.
+    """
+    csi = np.asarray(csi, dtype=np.float64)
+    if kind == "success":
+        return success_weights(scenario, csi)
+    if kind == "gain":
+        return csi
+    if kind == "log-gain":
+        return np.log10(csi) + 11.0
+    if kind == "none":
+        return np.ones_like(csi)
+    raise PolicyError(f"unknown knowledge '{kind}' (known: {', '.join(KNOWLEDGE)})")
+
+
+def decide(a_com, a_ctrl, csi, scenario: Scenario, kind: str = "success"):
+    """Turn an actor's outputs into an action: MBGM on a_com ⊙ κ(G), commands to scheduled
+    actuators only.
+
+    Parameters
+    ----------
+    a_com : ndarray (B, M+N, L)
+        Sigmoid scheduling weights.
+    a_ctrl : ndarray (B, N)
+        Commands in actuator units.
+
+    Returns
+    -------
+    D : ndarray (B, M+N, L) of bool
+    u : ndarray (B, N)
+        a_ctrl where the actuator is scheduled, else 0.
+    """
+    w = np.asarray(a_com, dtype=np.float64) * knowledge(kind, scenario, csi)
+    D = assign_batch(w, DROP_BELOW)
+    scheduled = D[:, scenario.M :].any(axis=2)
+    return D, np.where(scheduled, np.asarray(a_ctrl, dtype=np.float64), 0.0)

@@ -266,6 +266,8 @@ def from_dict(d: dict) -> Scenario:
             lo, hi = float(eig[0]), float(eig[1])
         except (TypeError, ValueError, IndexError):
             raise ScenarioError("recipe", "eig_range must be [lo, hi]") from None
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise ScenarioError("recipe", f"eig_range must be finite with lo < hi, got {eig!r}")
         lam = np.abs(np.linalg.eigvals(A))
         if lam.min() <= lo or lam.max() >= hi:
             raise ScenarioError(
@@ -299,7 +301,9 @@ def load(path) -> Scenario:
     try:
         d = json.loads(text)
     except json.JSONDecodeError as e:
-        raise ScenarioError("<file>", f"{path} is not valid JSON ({e.msg}, line {e.lineno})") from None
+        raise ScenarioError(
+            "<file>", f"{path} is not valid JSON ({e.msg}, line {e.lineno})"
+        ) from None
     return from_dict(d)
 
 

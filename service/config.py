@@ -1,0 +1,107 @@
+"""Service settings: one pydantic-settings object, read once, injected.
+
+Every field is an environment variable ``WNCS_<FIELD>``; nested groups use a
+double underscore, e.g. ``WNCS_ZENOH__ENABLED=true``,
+``WNCS_ZENOH__LISTEN='["tcp/0.0.0.0:7447"]'``, ``WNCS_STATE__DIR=/var/lib/wncs``.
+``python -m service`` flags override the environment. Tests override
+:func:`get_settings` through ``app.dependency_overrides``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+PACKAGE_ROOT = Path(__file__).resolve().parents[1]
+
+
+class ModelSettings(BaseModel):
+    """The trained GCA actor (ONNX) that plants with policy ``gca`` run."""
+
+    dir: Path | None = Field(None, description="Where model files live (default: <root>/models).")
+    default: str = Field(
+        "gca-{scenario}.onnx",
+        description="File name of a plant's model when its request names none; "
+        "'{scenario}' is replaced by the scenario name.",
+    )
+    path: Path | None = Field(
+        None, description="Model file of the default plant (overrides 'default')."
+    )
+    intra_op_threads: int = Field(1, ge=1, description="onnxruntime intra-op threads.")
+    loss_rates: str = Field(
+        "loss_rates.json", description="Stored actuator loss rates (in the model dir)."
+    )
+
+
+class ZenohSettings(BaseModel):
+    """The zenoh front (SPEC §5). Off unless enabled."""
+
+    enabled: bool = False
+    mode: Literal["peer", "client"] = "peer"
+    listen: list[str] = Field(default_factory=list, description="e.g. ['tcp/0.0.0.0:7447']")
+    connect: list[str] = Field(default_factory=list)
+    multicast_scouting: bool = Field(
+        False, description="zenoh multicast scouting (off: explicit endpoints only)."
+    )
+    config: Path | None = Field(None, description="A zenoh JSON5 config file applied first.")
+    queue_size: int = Field(10_000, ge=1, description="Messages waiting for the slot task.")
+
+
+class SlotSettings(BaseModel):
+    """Slot budget."""
+
+    slot_ms: float | None = Field(
+        None, gt=0, description="Budget of every plant without its own (default: scenario's)."
+    )
+
+
+class StateSettings(BaseModel):
+    """Persistence of the controllers' state across restarts."""
+
+    dir: Path | None = Field(None, description="State directory; no persistence when unset.")
+    every: int = Field(100, ge=1, description="Write a plant's state every S slots.")
+
+
+class SecuritySettings(BaseModel):
+    token: SecretStr | None = Field(
+        None, description="Bearer token required on every mutating endpoint when set."
+    )
+    max_body_bytes: int = Field(4 * 1024 * 1024, ge=1024, description="Request size limit.")
+
+
+class Settings(BaseSettings):
+    """Settings of one service process."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="WNCS_", env_nested_delimiter="__", extra="ignore"
+    )
+
+    host: str = "127.0.0.1"
+    port: int = 8000
+    root: Path = Field(PACKAGE_ROOT, description="Holds scenarios/ and models/.")
+    scenario: str = Field("L5-N5-M5", description="Scenario of the default plant.")
+    policy: str = Field("gca", description="Policy of the default plant.")
+    seed: int = Field(0, description="Policy seed of the default plant.")
+    log_level: str = "info"
+    model: ModelSettings = Field(default_factory=ModelSettings)
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    slot: SlotSettings = Field(default_factory=SlotSettings)
+    state: StateSettings = Field(default_factory=StateSettings)
+    security: SecuritySettings = Field(default_factory=SecuritySettings)
+
+    @property
+    def scenarios_dir(self) -> Path:
+        return self.root / "scenarios"
+
+    @property
+    def models_dir(self) -> Path:
+        return self.model.dir if self.model.dir is not None else self.root / "models"
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

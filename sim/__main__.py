@@ -1,0 +1,162 @@
+"""Command line of the simulator: ``python -m sim evaluate | loss-rates | make-scenarios``.
+
+Errors in the input (a scenario that is not valid, an unknown policy) end the
+command with a one-line message on stderr and exit status 2, no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from wncs.policies import PolicyError, policy_names
+from wncs.scenario import ScenarioError, load
+
+from .paths import scenario_path
+
+
+def _fmt(v, se=None):
+    if v is None:
+        return "not converged"
+    if not math.isfinite(v):
+        return str(v)
+    s = f"{v:.4g}" if abs(v) >= 1e4 else f"{v:.2f}"
+    if se is not None and math.isfinite(se):
+        s += f" ± {se:.3g}" if abs(se) >= 1e4 else f" ± {se:.2f}"
+    return s
+
+
+def format_table(rows) -> str:
+    head = (f"{'policy':<26} {'J ± se':>24} {'J_true':>12} {'estimation':>11} "
+            f"{'control':>11} {'state':>12}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        if r.get("J") is None:
+            lines.append(f"{r['policy']:<26} {'not converged':>24}")
+            continue
+        p = r["parts"]
+        lines.append(
+            f"{r['policy']:<26} {_fmt(r['J'], r['J_se']):>24} {_fmt(r['J_true']):>12} "
+            f"{_fmt(p['estimation']):>11} {_fmt(p['control']):>11} {_fmt(p['state']):>12}"
+        )
+    return "\n".join(lines)
+
+
+def _public(row: dict) -> dict:
+    keep = ("policy", "scenario", "episodes", "seed", "J", "J_se", "J_true", "parts")
+    out = {k: row.get(k) for k in keep}
+    if row.get("J") is None:
+        out["converged"] = False
+    return out
+
+
+def cmd_evaluate(args) -> int:
+    from .evaluate import evaluate, evaluate_all
+
+    sc = load(scenario_path(args.scenario))
+    if args.policy == "all":
+        rows = evaluate_all(sc, args.episodes, args.seed)
+    elif args.policy.endswith(".onnx"):
+        from .onnx_policy import OnnxPolicy
+
+        pol = OnnxPolicy(args.policy, sc)
+        rows = [evaluate(sc, pol.name, args.episodes, args.seed, policy=pol)]
+        rows[0]["policy"] = args.policy
+    else:
+        if args.policy not in policy_names():
+            # make_policy gives the precise reason (unknown name, needs a model, …)
+            from wncs.policies import make_policy
+
+            make_policy(args.policy, sc, {})
+        rows = [evaluate(sc, args.policy, args.episodes, args.seed)]
+    if args.json:
+        out = [_public(r) for r in rows]
+        print(json.dumps(out[0] if len(out) == 1 else out))
+    else:
+        print(f"scenario {sc.name}: {args.episodes} episodes × 100 slots, seed {args.seed}")
+        print(format_table(rows))
+    return 0
+
+
+def cmd_loss_rates(args) -> int:
+    from .calibrate import write_loss_rates
+
+    names = args.scenario or []
+    if not names:
+        from .paths import SCENARIOS
+
+        paths = sorted(SCENARIOS.glob("*.json"))
+    else:
+        paths = [scenario_path(n) for n in names]
+    table = write_loss_rates([load(p) for p in paths])
+    for name, entry in sorted(table.items()):
+        print(name, {s: [round(e, 3) for e in E] for s, E in entry["rates"].items()})
+    return 0
+
+
+def cmd_make_scenarios(args) -> int:
+    from .calibrate import make_scenarios, write_loss_rates
+
+    made = make_scenarios()
+    write_loss_rates(made)
+    for sc in made:
+        print(f"wrote scenarios/{sc.name}.json (hash {sc.content_hash()[:12]})")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from pathlib import Path
+
+    from .report import benchmark_table, calibration_run
+
+    out = Path(args.out)
+    if args.what == "calibration":
+        doc = calibration_run(out, "python -m sim report calibration")
+        for r in doc["rows"]:
+            print(f"bad_bias {r['bad_bias']}: Tr(QP) {r['estimation']:.2f}, J {r['J']:.1f}")
+    else:
+        sc = load(scenario_path(args.scenario))
+        cmd = (f"python -m sim report benchmarks --scenario {args.scenario} "
+               f"--episodes {args.episodes} --seed {args.seed}")
+        benchmark_table(sc, args.episodes, args.seed, out, cmd)
+        print((out / f"benchmarks-{sc.name}.md").read_text())
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sim", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    ev = sub.add_parser("evaluate", help="J and its parts for one policy (SPEC §2 metric)")
+    ev.add_argument("--scenario", default="L5-N5-M5", help="scenario file or shipped name")
+    ev.add_argument("--policy", required=True,
+                    help=f"a policy name, an .onnx actor, or 'all' ({', '.join(policy_names())})")
+    ev.add_argument("--episodes", type=int, default=100)
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--json", action="store_true", help="print one JSON object")
+    ev.set_defaults(fn=cmd_evaluate)
+    lr = sub.add_parser("loss-rates", help="estimate and store actuator loss rates")
+    lr.add_argument("--scenario", action="append", help="scenario (repeatable; default all)")
+    lr.set_defaults(fn=cmd_loss_rates)
+    ms = sub.add_parser("make-scenarios", help="regenerate the shipped, calibrated scenarios")
+    ms.set_defaults(fn=cmd_make_scenarios)
+    rp = sub.add_parser("report", help="write result tables to docs/results/")
+    rp.add_argument("what", choices=["benchmarks", "calibration"])
+    rp.add_argument("--scenario", default="L5-N5-M5")
+    rp.add_argument("--episodes", type=int, default=100)
+    rp.add_argument("--seed", type=int, default=0)
+    rp.add_argument("--out", default="docs/results")
+    rp.set_defaults(fn=cmd_report)
+    args = ap.parse_args(argv)
+    if getattr(args, "episodes", 1) < 1:
+        ap.error("--episodes must be >= 1")
+    try:
+        return args.fn(args)
+    except (ScenarioError, PolicyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""The SPEC §2 evaluation: J and its parts over fixed seeds, with standard errors.
+
+J = (1 / (T·E)) Σ_e Σ_t c(t) over E episodes of T slots, deterministic policies,
+evaluation streams (purpose EVAL) disjoint from training and calibration.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from wncs.policies import NotConvergedError, make_policy, policy_names
+from wncs.scenario import Scenario
+
+from .calibrate import estimate_loss_rates, load_loss_rates
+from .env import EVAL, BatchedEnv, run_policy
+
+MAX_BATCH = 100  # episodes run side by side in one batched environment
+
+
+def summarise(per_slot: dict) -> dict:
+    """Per-slot arrays (E, T) → J, its standard error over episodes, J_true, parts."""
+    ep = per_slot["cost"].mean(axis=1)
+    E = ep.size
+    return {
+        "J": float(ep.mean()),
+        "J_se": float(ep.std(ddof=1) / np.sqrt(E)) if E > 1 else float("nan"),
+        "J_true": float(per_slot["true_cost"].mean()),
+        "parts": {k: float(per_slot[k].mean()) for k in ("estimation", "control", "state")},
+        "episode_J": ep.tolist(),
+    }
+
+
+def rollout(scenario: Scenario, policy, episodes: int = 100, seed: int = 0,
+            horizon: int = 100, purpose: int = EVAL) -> dict:
+    """Per-slot cost arrays (E, T) of a policy over episodes 0..E−1 of ``seed``."""
+    chunks = []
+    for start in range(0, episodes, MAX_BATCH):
+        idx = np.arange(start, min(episodes, start + MAX_BATCH))
+        env = BatchedEnv(scenario, len(idx), horizon)
+        out = run_policy(env, policy, seed, idx, purpose)
+        chunks.append(out)
+    keys = ("cost", "state", "estimation", "control", "true_cost")
+    return {k: np.concatenate([c[k] for c in chunks]) for k in keys}
+
+
+def loss_rates_for(scenario: Scenario) -> tuple[dict, bool]:
+    """Stored loss rates, or freshly estimated ones (second item False) when none match."""
+    stored = load_loss_rates(scenario)
+    if stored is not None:
+        return stored, True
+    from wncs.policies import LOSS_AWARE_SCHEDULERS
+
+    return {s: estimate_loss_rates(scenario, s).tolist() for s in LOSS_AWARE_SCHEDULERS}, False
+
+
+def evaluate(scenario: Scenario, policy_name: str, episodes: int = 100, seed: int = 0,
+             loss_rates: dict | None = None, policy=None) -> dict:
+    """Evaluate one policy by name (or a prebuilt ``policy``); a loss-aware controller whose
+    recursion does not converge gives ``{"converged": False}`` and no J."""
+    row = {"policy": policy_name, "scenario": scenario.name, "episodes": episodes, "seed": seed}
+    if policy is None:
+        if loss_rates is None:
+            loss_rates, _ = loss_rates_for(scenario)
+        try:
+            policy = make_policy(policy_name, scenario, loss_rates)
+        except NotConvergedError as e:
+            row.update({"converged": False, "info": e.info, "J": None})
+            return row
+    row.update(summarise(rollout(scenario, policy, episodes, seed)))
+    if getattr(policy, "info", None):
+        row["info"] = policy.info
+    return row
+
+
+def evaluate_all(scenario: Scenario, episodes: int = 100, seed: int = 0, names=None):
+    loss_rates, _ = loss_rates_for(scenario)
+    return [evaluate(scenario, n, episodes, seed, loss_rates) for n in (names or policy_names())]
+
+
+def paired_ratio(a: dict, b: dict) -> dict:
+    """J_a / J_b with the standard error of the paired per-episode difference (same seeds)."""
+    da = np.asarray(a["episode_J"])
+    db = np.asarray(b["episode_J"])
+    diff = da - db
+    return {
+        "ratio": float(da.mean() / db.mean()),
+        "diff": float(diff.mean()),
+        "diff_se": float(diff.std(ddof=1) / np.sqrt(diff.size)),
+    }
