@@ -65,29 +65,22 @@ def _cov_sqrt(W):
         return U @ np.diag(np.sqrt(np.clip(ev, 0, None)))
 
 
-class BatchedEnv:
-    """B plants in lock-step on numpy arrays (float64): the training and evaluation workhorse.
+class PlantRadio:
+    """The true plants and their radio, B in lock-step: what the simulator owns.
 
-    No autoreset: every plant starts together at :meth:`reset` and all are
-    truncated together after ``horizon`` slots (slot ``horizon − 1`` is a
-    truncation, not a terminal); the caller resets.
-
-    Attributes after :meth:`reset` / :meth:`step` (B plants):
-    ``x`` (B, K) true state, ``h`` (B, M+N, L) channel state indices,
-    ``x_hat`` (B, K), ``P`` (B, K, K), ``u_prev`` (B, N), ``aoi`` (B, M+N),
-    ``t`` slot index.
+    Per slot: :meth:`transmit` draws which scheduled devices get through and
+    the sensor values y(t); :meth:`advance` applies u_rx(t) to the true plant
+    (clipped to ±x_max) and moves the channels to G(t+1).
     """
 
-    def __init__(self, scenario: Scenario, n_plants: int, horizon: int = 100):
+    def __init__(self, scenario: Scenario, n_plants: int):
         self.sc = scenario
         self.B = int(n_plants)
-        self.horizon = int(horizon)
         self._succ = scenario.success  # (H,)
         self._gains = scenario.gains
         self._cum = scenario.cum_transitions  # (D, L, H, H)
         self._dl = (np.arange(scenario.D)[:, None], np.arange(scenario.L)[None, :])
 
-    # ------------------------------------------------------------------ episodes
     def reset(self, seed: int, episodes=None, purpose: int = EVAL):
         """Start B episodes; ``episodes`` (default 0..B−1) index the CRN streams."""
         sc = self.sc
@@ -99,22 +92,92 @@ class BatchedEnv:
         u0 = np.stack([s.channel_init for s in self.streams])  # (B, D, L)
         self.h = sample_states(sc.cum_stationary[None], u0)
         self.x = np.zeros((self.B, sc.K))
-        self.x_hat = np.zeros((self.B, sc.K))
-        self.P = np.zeros((self.B, sc.K, sc.K))
-        self.u_prev = np.zeros((self.B, sc.N))
-        self.aoi = np.zeros((self.B, sc.D), dtype=np.int64)
         self.t = 0
         self._draws = None
-        return self.observation()
-
-    def policy_rngs(self):
-        """The policy stream of every plant (for randomised schedulers)."""
-        return [s.policy for s in self.streams]
 
     @property
     def csi(self):
         """G(t): linear gains (B, M+N, L)."""
         return self._gains[self.h]
+
+    def _slot_draws(self):
+        k = self.t % CHUNK
+        if k == 0 or self._draws is None:
+            chunks = [s.chunk() for s in self.streams]
+            self._draws = {key: np.stack([c[key] for c in chunks]) for key in chunks[0]}
+        self._r = {key: a[:, k] for key, a in self._draws.items()}
+        return self._r
+
+    def transmit(self, D, no_contention: bool = False):
+        """Slot t's packets under assignment D (B, M+N, L).
+
+        Returns
+        -------
+        delivered : ndarray (B, M+N) of bool
+            Sensor packet arrived / actuator command decoded.
+        p : ndarray (B, M+N)
+            1 − ε on the assigned channel, 0 when unassigned.
+        y : ndarray (B, M)
+            y(t) = C x(t) + v(t) (what a sensor sends; only delivered rows reach the controller).
+        """
+        r = self._slot_draws()
+        D = np.asarray(D, dtype=bool)
+        has = D.any(axis=2)
+        ch = D.argmax(axis=2)
+        h_assigned = np.take_along_axis(self.h, ch[:, :, None], axis=2)[:, :, 0]
+        p = np.where(has, self._succ[h_assigned], 0.0)
+        delivered = np.ones_like(has) if no_contention else r["packet"] < p
+        return delivered, p, plant.measure(self.x, r["v"], self.sc.C)
+
+    def advance(self, u_rx):
+        """x(t+1) = clip(A x + B u_rx + w); G(t+1) by one inverse-CDF draw per chain."""
+        r = self._r
+        self.x = plant.step(self.x, u_rx, r["w"], self.sc.A, self.sc.B, self.sc.x_max)
+        rows = self._cum[self._dl[0], self._dl[1], self.h]  # (B, D, L, H)
+        self.h = sample_states(rows, r["channel"])
+        self.t += 1
+
+
+class BatchedEnv:
+    """B plants in lock-step on numpy arrays (float64): the training and evaluation workhorse.
+
+    The true plants and radio (:class:`PlantRadio`) plus the controller side:
+    the mKF, u_rx(t−1) and the AoI. No autoreset: every plant starts together
+    at :meth:`reset` and all are truncated together after ``horizon`` slots
+    (slot ``horizon − 1`` is a truncation, not a terminal); the caller resets.
+
+    Attributes after :meth:`reset` / :meth:`step` (B plants):
+    ``x`` (B, K) true state, ``h`` (B, M+N, L) channel state indices,
+    ``x_hat`` (B, K), ``P`` (B, K, K), ``u_prev`` (B, N), ``aoi`` (B, M+N),
+    ``t`` slot index.
+    """
+
+    def __init__(self, scenario: Scenario, n_plants: int, horizon: int = 100):
+        self.sc = scenario
+        self.B = int(n_plants)
+        self.horizon = int(horizon)
+        self.radio = PlantRadio(scenario, n_plants)
+
+    x = property(lambda self: self.radio.x)
+    h = property(lambda self: self.radio.h)
+    t = property(lambda self: self.radio.t)
+    streams = property(lambda self: self.radio.streams)
+    episodes = property(lambda self: self.radio.episodes)
+    csi = property(lambda self: self.radio.csi, doc="G(t): linear gains (B, M+N, L).")
+
+    def reset(self, seed: int, episodes=None, purpose: int = EVAL):
+        """Start B episodes; ``episodes`` (default 0..B−1) index the CRN streams."""
+        sc = self.sc
+        self.radio.reset(seed, episodes, purpose)
+        self.x_hat = np.zeros((self.B, sc.K))
+        self.P = np.zeros((self.B, sc.K, sc.K))
+        self.u_prev = np.zeros((self.B, sc.N))
+        self.aoi = np.zeros((self.B, sc.D), dtype=np.int64)
+        return self.observation()
+
+    def policy_rngs(self):
+        """The policy stream of every plant (for randomised schedulers)."""
+        return [s.policy for s in self.radio.streams]
 
     def observation(self) -> Observation:
         return Observation(
@@ -122,14 +185,6 @@ class BatchedEnv:
             x_hat=self.x_hat, P=self.P, u_prev=self.u_prev, csi=self.csi, aoi=self.aoi,
         )
 
-    def _slot_draws(self):
-        k = self.t % CHUNK
-        if k == 0 or self._draws is None:
-            chunks = [s.chunk() for s in self.streams]
-            self._draws = {key: np.stack([c[key] for c in chunks]) for key in chunks[0]}
-        return {key: a[:, k] for key, a in self._draws.items()}
-
-    # ------------------------------------------------------------------ one slot
     def step(self, D, u_tx, no_contention: bool = False):
         """Play slot t with assignment D (B, M+N, L) bool and commands u_tx (B, N).
 
@@ -145,30 +200,19 @@ class BatchedEnv:
             True after slot ``horizon − 1``.
         """
         sc = self.sc
-        r = self._slot_draws()
-        D = np.asarray(D, dtype=bool)
-        has = D.any(axis=2)
-        ch = D.argmax(axis=2)
-        h_assigned = np.take_along_axis(self.h, ch[:, :, None], axis=2)[:, :, 0]
-        p = np.where(has, self._succ[h_assigned], 0.0)
-        delivered = np.ones_like(has) if no_contention else r["packet"] < p
+        delivered, p, y = self.radio.transmit(D, no_contention)
         received, acked = delivered[:, : sc.M], delivered[:, sc.M :]
         u_rx = np.where(acked, u_tx, 0.0)
 
         state, est, ctrl = cost_parts(self.x_hat, self.P, u_rx, sc.Q, sc.R)
         tc = true_cost(self.x, u_rx, sc.Q, sc.R)
 
-        y = plant.measure(self.x, r["v"], sc.C)
         self.x_hat, self.P = estimator.step(
             self.x_hat, self.P, y, received, u_rx, sc.A, sc.B, sc.C, sc.V, sc.W
         )
-        self.x = plant.step(self.x, u_rx, r["w"], sc.A, sc.B, sc.x_max)
+        self.radio.advance(u_rx)
         self.u_prev = u_rx
         self.aoi = aoi_next(self.aoi, delivered)
-        # G(t+1): one inverse-CDF draw per (device, channel) chain
-        rows = self._cum[self._dl[0], self._dl[1], self.h]  # (B, D, L, H)
-        self.h = sample_states(rows, r["channel"])
-        self.t += 1
         info = {
             "cost": state + est + ctrl, "state": state, "estimation": est, "control": ctrl,
             "true_cost": tc, "delivered": delivered, "u_rx": u_rx, "success_prob": p,

@@ -85,10 +85,11 @@ def test_generation_reproducible():
 
 def test_bad_bias_moves_down_more_often():
     sc = scn.generate(3, 3, 2, 3, seed=0, bad_bias=2.0)
-    T = sc.transitions[..., 1:-1, :]  # interior rows
-    h = np.arange(1, sc.H - 1)
+    T = sc.transitions
+    h = np.arange(1, sc.H - 1)  # interior rows
     down = T[..., h, h - 1]
     up = T[..., h, h + 1]
+    assert down.shape == (5, 3, sc.H - 2)
     np.testing.assert_allclose(down, 2.0 * up, rtol=1e-12)
 
 
@@ -189,13 +190,10 @@ def test_non_stochastic_transition_row(good):
 
 
 def test_negative_transition_probability(good):
-    row = good["transitions"][0][0][5]
-    row[5] -= 0.2
-    row[4] += 0.4
-    row[6] -= 0.2 - row[6] if row[6] < 0.2 else 0.0
-    # make the row still sum to one but with a negative entry
-    row[:] = [0.0] * 10
+    # the row still sums to one but has a negative entry
+    row = [0.0] * 10
     row[5], row[6] = -0.5, 1.5
+    good["transitions"][0][0][5] = row
     refused(good, "transitions")
 
 
@@ -238,6 +236,15 @@ def test_non_finite_in_file_named(tmp_path, good):
 @pytest.mark.parametrize("factor", [1.2, 0.9, -1.0])
 def test_eigenvalues_outside_recipe_range(good, factor):
     good["A"] = (factor * np.asarray(good["A"])).tolist()
+    refused(good, "A")
+
+
+def test_complex_eigenvalues_refused(good):
+    # a rotation scaled to modulus 1.05: |λ| inside (1.0, 1.1), λ itself not real
+    th = 0.3
+    Rm = 1.05 * np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1]])
+    Rm[2, 2] = 1.05
+    good["A"] = Rm.tolist()
     refused(good, "A")
 
 

@@ -28,9 +28,11 @@ from .scenario import Scenario
 SCHEDULERS = ("round_robin", "persistent", "aoi_greedy", "csi_greedy", "random")
 CONTROLLERS = ("lqr", "modified_lqr")
 BENCHMARKS = tuple(f"{s}+{c}" for c in CONTROLLERS for s in SCHEDULERS)
-REFERENCE = ("sa_aoi+sa_lqr", "oracle")
+REFERENCE = ("sa_aoi+sa_lqr", "voi+sa_lqr", "oracle")
 # Schedulers whose loss rates a loss-aware controller needs.
 LOSS_AWARE_SCHEDULERS = SCHEDULERS + ("sa_aoi",)
+# voi+sa_lqr is designed with sa_aoi's loss rates (its own depend on the controller).
+_LOSS_RATES_OF = {"voi": "sa_aoi"}
 
 
 class PolicyError(ValueError):
@@ -228,9 +230,46 @@ class SuccessAwareAoI(Scheduler):
         return assign_batch(w, DROP_BELOW)
 
 
+class ValueOfInformation(Scheduler):
+    """MBGM on the one-slot value of each delivery times its success probability (ours).
+
+    A sensor is worth the drop in Tr(Θ P) if its packet alone arrives,
+    v_m = c_m P Θ P c_mᵀ / (c_m P c_mᵀ + V_mm); an actuator is worth the drop in
+    the cost-to-go x'ᵀ S x' from applying its best single command,
+    v_n = (b_nᵀ S A x̂)² / (R_nn + b_nᵀ S b_n). Both are costs, so they compare;
+    P grows while a sensor is not heard, which gives fairness without an AoI
+    term. Θ = S = the loss-aware Riccati solution of the paired controller.
+    Pairs of weight ≤ 1e-6 are dropped.
+    """
+
+    name = "voi"
+
+    def __init__(self, scenario: Scenario, S=None):
+        super().__init__(scenario)
+        sc = scenario
+        self.S = S if S is not None else dlqr(sc.A, sc.B, sc.Q, sc.R, sc.beta)[1]
+        self.SA = self.S @ sc.A
+        self.bSb = np.einsum("kn,kj,jn->n", sc.B, self.S, sc.B)
+
+    def values(self, obs):
+        """Per-device value (B, M+N): sensors first, then actuators."""
+        sc = self.sc
+        PC = obs.P @ sc.C.T  # (B, K, M)
+        den = np.einsum("mk,bkm->bm", sc.C, PC) + np.diag(sc.V)[None]
+        v_s = np.einsum("bkm,kj,bjm->bm", PC, self.S, PC) / den
+        bSAx = obs.x_hat @ (sc.B.T @ self.SA).T  # (B, N)
+        v_a = bSAx**2 / (np.diag(sc.R) + self.bSb)
+        return np.concatenate([v_s, v_a], axis=1)
+
+    def schedule(self, obs):
+        w = (self.values(obs)[:, :, None] + 1e-3) * success_weights(self.sc, obs.csi)
+        return assign_batch(w, DROP_BELOW)
+
+
 _SCHEDULERS = {
     cls.name: cls
-    for cls in (RoundRobin, Persistent, AoIGreedy, CSIGreedy, RandomScheduler, SuccessAwareAoI)
+    for cls in (RoundRobin, Persistent, AoIGreedy, CSIGreedy, RandomScheduler, SuccessAwareAoI,
+                ValueOfInformation)
 }
 
 
@@ -322,7 +361,7 @@ def make_policy(name: str, scenario: Scenario, loss_rates: dict | None = None) -
             f"'oracle' (schedulers: {', '.join(SCHEDULERS)}; controllers: {', '.join(CONTROLLERS)})"
         )
     sched_name, ctrl_name = name.split("+", 1)
-    if name == "sa_aoi+sa_lqr":
+    if name in ("sa_aoi+sa_lqr", "voi+sa_lqr"):
         pass
     elif sched_name not in SCHEDULERS or ctrl_name not in CONTROLLERS:
         if ctrl_name in ("td3_ctrl",) or sched_name.startswith("td3") or name == "gca":
@@ -331,15 +370,18 @@ def make_policy(name: str, scenario: Scenario, loss_rates: dict | None = None) -
             f"unknown policy '{name}' (schedulers: {', '.join(SCHEDULERS)}; "
             f"controllers: {', '.join(CONTROLLERS)}; or sa_aoi+sa_lqr, oracle)"
         )
-    scheduler = make_scheduler(sched_name, sc)
     if ctrl_name == "lqr":
         F, _ = dlqr(sc.A, sc.B, sc.Q, sc.R, sc.beta)
-        return Policy(name, sc, scheduler, LinearController(F))
-    E = _loss_rates_for(sched_name, loss_rates, sc)
+        return Policy(name, sc, make_scheduler(sched_name, sc), LinearController(F))
+    E = _loss_rates_for(_LOSS_RATES_OF.get(sched_name, sched_name), loss_rates, sc)
     sol = modified_lqr(sc.A, sc.B, sc.Q, sc.R, sc.beta, E)
     info = {"loss_rates": E.tolist(), "converged": sol.converged, "iterations": sol.iterations}
     if not sol.converged:
         raise NotConvergedError(name, info)
+    if sched_name == "voi":
+        scheduler = ValueOfInformation(sc, sol.S)
+    else:
+        scheduler = make_scheduler(sched_name, sc)
     if ctrl_name == "modified_lqr":
         return Policy(name, sc, scheduler, LinearController(sol.F), info=info)
     gain = SubsetGain(sc.A, sc.B, sc.R, sol.S, sc.beta)

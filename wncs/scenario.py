@@ -268,11 +268,18 @@ def from_dict(d: dict) -> Scenario:
             raise ScenarioError("recipe", "eig_range must be [lo, hi]") from None
         if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
             raise ScenarioError("recipe", f"eig_range must be finite with lo < hi, got {eig!r}")
-        lam = np.abs(np.linalg.eigvals(A))
+        # The recipe draws real eigenvalues in (lo, hi): a complex or negative
+        # eigenvalue is outside the declared range even if its modulus is inside.
+        ev = np.linalg.eigvals(A)
+        if np.any(np.abs(ev.imag) > 1e-8):
+            raise ScenarioError(
+                "A", f"has complex eigenvalues, outside the declared real range ({lo}, {hi})"
+            )
+        lam = ev.real
         if lam.min() <= lo or lam.max() >= hi:
             raise ScenarioError(
                 "A",
-                f"eigenvalue moduli span [{lam.min():.6g}, {lam.max():.6g}], outside the "
+                f"eigenvalues span [{lam.min():.6g}, {lam.max():.6g}], outside the "
                 f"declared range ({lo}, {hi})",
             )
     seed = d.get("seed")

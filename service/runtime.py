@@ -1,0 +1,294 @@
+"""Policy runtime: the GCA actor on onnxruntime, with the baseline fallback.
+
+``gca`` runs the exported actor (SPEC §3 interface) and turns its output into an
+assignment outside the graph: weights ``a_com ⊙ κ(G)`` in float64, MBGM
+(:func:`wncs.matching.assign`, pairs with weight ≤ 1e-6 dropped), and the
+commands ``a_ctrl`` for the scheduled actuators only. When the model is
+missing, corrupt, built for another scenario or raises, the plant answers with
+``csi_greedy+lqr`` and says so (``fallback: true``); the service keeps serving.
+
+This module must not import torch or the simulator.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from wncs.matching import DROP_BELOW, assign
+from wncs.policies import Observation, make_policy, success_weights
+from wncs.scenario import Scenario
+
+log = logging.getLogger("service.runtime")
+
+FALLBACK_POLICY = "csi_greedy+lqr"
+KNOWLEDGE = ("success", "gain", "log-gain", "none")
+REQUIRED_INPUTS = ("x_hat", "P", "u_prev", "csi")
+OPTIONAL_INPUTS = ("aoi",)
+OUTPUTS = ("a_com", "a_ctrl")
+
+
+class ModelUnavailable(RuntimeError):
+    """The model cannot serve this scenario; ``reason`` is one of missing, corrupt,
+    mismatched, failing."""
+
+    def __init__(self, reason: str, message: str):
+        self.reason = reason
+        super().__init__(message)
+
+
+# --------------------------------------------------------------------------- loss rates
+
+
+def read_loss_rates(path: Path, scenario: Scenario) -> dict | None:
+    """Stored actuator loss rates ``{scheduler: [E_0..E_{N−1}]}`` for this scenario.
+
+    The file maps scenario names to ``{scenario_hash, seed, episodes, rates}``; an
+    entry counts only when its hash is the scenario's content hash (rates
+    estimated for another plant are not reused).
+    """
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict):
+        return None
+    h = scenario.content_hash()
+    entries = [data.get(scenario.name)] + [v for k, v in data.items() if k != scenario.name]
+    for entry in entries:
+        if isinstance(entry, dict) and entry.get("scenario_hash") == h:
+            rates = entry.get("rates")
+            return rates if isinstance(rates, dict) else None
+    return None
+
+
+# --------------------------------------------------------------------------- the actor
+
+
+def _knowledge(scenario: Scenario, kind: str, csi):
+    """κ(G) of SPEC §3, float64 (B, M+N, L)."""
+    if kind == "success":
+        return success_weights(scenario, csi)
+    if kind == "gain":
+        return np.asarray(csi, dtype=np.float64)
+    if kind == "log-gain":
+        return np.log10(csi) + 11.0
+    return np.ones_like(csi, dtype=np.float64)
+
+
+class OnnxActor:
+    """One onnxruntime session of an exported actor, checked against a scenario."""
+
+    def __init__(self, path: Path, scenario: Scenario, intra_op_threads: int = 1):
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        try:
+            blob = self.path.read_bytes()
+        except FileNotFoundError:
+            raise ModelUnavailable("missing", f"model file {self.path.name} not found") from None
+        except OSError as e:
+            raise ModelUnavailable("missing", f"cannot read {self.path.name}: {e}") from None
+        self.sha256 = hashlib.sha256(blob).hexdigest()
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = intra_op_threads
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(
+                blob, sess_options=opts, providers=["CPUExecutionProvider"]
+            )
+        except Exception as e:  # onnxruntime raises its own exception types
+            raise ModelUnavailable("corrupt", f"{self.path.name} is not a loadable ONNX model: "
+                                   f"{str(e).splitlines()[0][:200]}") from None
+        self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
+        self._check(scenario)
+        self.sc = scenario
+        self.knowledge = self.metadata.get("knowledge", "success")
+        # The first run allocates; do it now so the first slot does not pay for it.
+        try:
+            self.run(_probe(scenario))
+        except Exception as e:
+            if isinstance(e, ModelUnavailable):
+                raise
+            raise ModelUnavailable("failing", f"{self.path.name} fails on a probe input: "
+                                   f"{str(e).splitlines()[0][:200]}") from None
+
+    def _check(self, sc: Scenario):
+        ins = {i.name: i for i in self.session.get_inputs()}
+        outs = {o.name: o for o in self.session.get_outputs()}
+        missing = [n for n in REQUIRED_INPUTS if n not in ins]
+        extra = [n for n in ins if n not in REQUIRED_INPUTS + OPTIONAL_INPUTS]
+        if missing or extra:
+            raise ModelUnavailable(
+                "mismatched", f"model inputs {sorted(ins)}: expected {list(REQUIRED_INPUTS)}"
+                f" (+ optional {list(OPTIONAL_INPUTS)})")
+        if any(n not in outs for n in OUTPUTS):
+            raise ModelUnavailable(
+                "mismatched", f"model outputs {sorted(outs)}: expected {list(OUTPUTS)}")
+        want = {
+            "x_hat": (sc.K,), "P": (sc.K, sc.K), "u_prev": (sc.N,), "csi": (sc.D, sc.L),
+            "aoi": (sc.D,), "a_com": (sc.D, sc.L), "a_ctrl": (sc.N,),
+        }
+        for name, arg in list(ins.items()) + list(outs.items()):
+            dims = list(arg.shape)[1:]  # leading batch axis B
+            for got, exp in zip(dims, want[name], strict=False):
+                if isinstance(got, int) and got != exp:
+                    raise ModelUnavailable(
+                        "mismatched", f"model {name} has shape {arg.shape}, scenario "
+                        f"'{sc.name}' needs [B, {', '.join(map(str, want[name]))}]")
+            if len(dims) != len(want[name]):
+                raise ModelUnavailable("mismatched", f"model {name} has rank {len(arg.shape)}")
+        h = self.metadata.get("scenario_hash")
+        if h is None:
+            raise ModelUnavailable("mismatched", "model metadata has no 'scenario_hash'")
+        if h != sc.content_hash():
+            raise ModelUnavailable(
+                "mismatched", f"model was trained for scenario hash {h[:12]}…, plant scenario "
+                f"'{sc.name}' has {sc.content_hash()[:12]}…")
+        kappa = self.metadata.get("knowledge", "success")
+        if kappa not in KNOWLEDGE:
+            raise ModelUnavailable(
+                "mismatched", f"model metadata knowledge '{kappa}' not one of {KNOWLEDGE}")
+        self.has_aoi = "aoi" in ins
+        self.input_names = list(ins)
+
+    def run(self, obs: Observation):
+        """a_com (B, M+N, L) and a_ctrl (B, N) in float64; raises on a failing graph."""
+        feeds = {
+            "x_hat": obs.x_hat.astype(np.float32),
+            "P": obs.P.astype(np.float32),
+            "u_prev": obs.u_prev.astype(np.float32),
+            "csi": obs.csi.astype(np.float32),
+        }
+        if self.has_aoi:
+            feeds["aoi"] = obs.aoi.astype(np.float32)
+        a_com, a_ctrl = self.session.run(list(OUTPUTS), feeds)
+        sc, B = self.sc, obs.x_hat.shape[0]
+        if a_com.shape != (B, sc.D, sc.L) or a_ctrl.shape != (B, sc.N):
+            raise ModelUnavailable("failing", f"model outputs have shapes {a_com.shape}, "
+                                   f"{a_ctrl.shape}")
+        if not (np.isfinite(a_com).all() and np.isfinite(a_ctrl).all()):
+            raise ModelUnavailable("failing", "model output is not finite")
+        return a_com.astype(np.float64), a_ctrl.astype(np.float64)
+
+
+def _probe(sc: Scenario) -> Observation:
+    return Observation(
+        t=np.zeros(1, dtype=np.int64), x_hat=np.zeros((1, sc.K)), P=np.eye(sc.K)[None],
+        u_prev=np.zeros((1, sc.N)), csi=np.full((1, sc.D, sc.L), 1e-7),
+        aoi=np.zeros((1, sc.D), dtype=np.int64),
+    )
+
+
+class _NoScheduler:
+    """GCA keeps no scheduler memory beyond the AoI that the controller keeps."""
+
+    randomised = False
+
+    def reset(self, rngs):
+        pass
+
+    def observe(self, D, delivered):
+        pass
+
+    def memory(self, b):
+        return {}
+
+    def restore(self, b, memory):
+        pass
+
+
+class GCAPolicy:
+    """The GCA-DRL codesign policy on an :class:`OnnxActor` (SPEC §3)."""
+
+    name = "gca"
+    no_contention = False
+
+    def __init__(self, actor: OnnxActor):
+        self.actor = actor
+        self.sc = actor.sc
+        self.scheduler = _NoScheduler()
+        self.randomised = False
+
+    def reset(self, rngs):
+        pass
+
+    def observe(self, D, delivered):
+        pass
+
+    def decide(self, obs: Observation):
+        """(D, u, policy_ns, matching_ns) for one plant (B = 1)."""
+        t0 = time.perf_counter_ns()
+        a_com, a_ctrl = self.actor.run(obs)
+        t1 = time.perf_counter_ns()
+        # a_com ⊙ κ(G) in float64, then MBGM; pairs with weight ≤ 1e-6 dropped
+        w = a_com[0] * _knowledge(self.sc, self.actor.knowledge, obs.csi[0])
+        D = assign(w, DROP_BELOW)
+        t2 = time.perf_counter_ns()
+        scheduled = D[self.sc.M :].any(axis=1)
+        u = np.where(scheduled, a_ctrl[0], 0.0)
+        return D, u, t1 - t0, t2 - t1
+
+
+# --------------------------------------------------------------------------- model store
+
+
+@dataclass
+class ModelStatus:
+    path: Path | None
+    actor: OnnxActor | None = None
+    reason: str | None = None
+    message: str | None = None
+    metadata: dict = field(default_factory=dict)
+
+
+class ModelStore:
+    """Loads each (model file, scenario) pair once and shares the session between plants."""
+
+    def __init__(self, intra_op_threads: int = 1, on_unavailable=None):
+        self.threads = intra_op_threads
+        self._cache: dict[tuple, ModelStatus] = {}
+        self.on_unavailable = on_unavailable
+
+    def get(self, path: Path, scenario: Scenario) -> ModelStatus:
+        try:
+            mtime = path.stat().st_mtime_ns
+        except OSError:
+            mtime = None
+        key = (str(path), mtime, scenario.content_hash())
+        st = self._cache.get(key)
+        if st is None:
+            st = ModelStatus(path=path)
+            try:
+                st.actor = OnnxActor(path, scenario, self.threads)
+                st.metadata = st.actor.metadata
+                log.info("model %s loaded for scenario %s (knowledge %s)", path.name,
+                         scenario.name, st.actor.knowledge)
+            except ModelUnavailable as e:
+                st.reason, st.message = e.reason, str(e)
+                log.warning("model unavailable (%s): %s; plants fall back to %s",
+                            e.reason, e, FALLBACK_POLICY)
+                if self.on_unavailable is not None:
+                    self.on_unavailable(e.reason)
+            self._cache[key] = st
+        return st
+
+    def close(self):
+        self._cache.clear()
+
+
+def build_policy(name: str, scenario: Scenario, loss_rates: dict | None):
+    """A baseline / reference policy by name (raises wncs.policies.PolicyError)."""
+    return make_policy(name, scenario, loss_rates)
+
+
+def fallback_policy(scenario: Scenario):
+    return make_policy(FALLBACK_POLICY, scenario)

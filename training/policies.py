@@ -1,0 +1,215 @@
+"""Actor and twin critics of GCA-DRL and the DRL baselines (torch).
+
+The actor is the whole policy up to κ, matching and masking: it takes the raw MDP
+state (x̂ (B, K), P (B, K, K), u_rx(t−1) (B, N), linear CSI (B, M+N, L), optional
+AoI (B, M+N)) and does its own input normalisation (asinh-scaled x̂, P and u,
+log10 CSI, log1p AoI) and output scaling, so that the exported ONNX graph is the
+policy (STYLE item 6).
+
+Scheduling outputs by algorithm (``com_shape``): gca (M+N, L) sigmoid weights;
+td3_prio and single_td3 ``prio`` (M+N,) priorities; single_td3 ``thresh`` (M+N, L);
+``round`` (L,); td3_ctrl none (a zero (M+N, L) placeholder in the export).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+LN10 = math.log(10.0)
+X_CLAMP = 1e6  # the analytic critic baseline is evaluated on x̂ clamped here (float32 range)
+
+
+def mlp(n_in: int, hidden, n_out: int, layernorm: bool) -> nn.Sequential:
+    """Linear → (LayerNorm) → ReLU for every hidden width, then a linear output layer."""
+    layers: list[nn.Module] = []
+    for h in hidden:
+        layers.append(nn.Linear(n_in, h))
+        if layernorm:
+            layers.append(nn.LayerNorm(h))
+        layers.append(nn.ReLU())
+        n_in = h
+    layers.append(nn.Linear(n_in, n_out))
+    return nn.Sequential(*layers)
+
+
+class Features(nn.Module):
+    """Raw state → normalised feature vector (B, F); scales are buffers, exported with the graph.
+
+    x̂ → asinh(x̂ / x_scale), P → asinh(P / p_scale), u_prev → asinh(u / u_scale),
+    CSI → (log10 g + 5.5) / 3, AoI → log1p(AoI) / 2.
+    """
+
+    def __init__(self, K, M, N, L, x_scale=1.0, p_scale=1.0, u_scale=1.0, use_aoi=False):
+        super().__init__()
+        self.K, self.M, self.N, self.L = K, M, N, L
+        self.use_aoi = use_aoi
+        self.register_buffer("x_scale", torch.tensor(float(x_scale)))
+        self.register_buffer("p_scale", torch.tensor(float(p_scale)))
+        self.register_buffer("u_scale", torch.tensor(float(u_scale)))
+        self.dim = K + K * K + N + (M + N) * L + ((M + N) if use_aoi else 0)
+
+    def forward(self, x_hat, P, u_prev, csi, aoi=None):
+        B = x_hat.shape[0]
+        parts = [
+            torch.asinh(x_hat / self.x_scale),
+            torch.asinh(P.reshape(B, -1) / self.p_scale),
+            torch.asinh(u_prev / self.u_scale),
+            (torch.log(torch.clamp(csi, min=1e-30)) / LN10 + 5.5).reshape(B, -1) / 3.0,
+        ]
+        if self.use_aoi:
+            parts.append(torch.log1p(torch.clamp(aoi, min=0.0)) / 2.0)
+        return torch.cat(parts, dim=1)
+
+
+def com_shape(algo: str, mapping: str, M: int, N: int, L: int):
+    """Shape of the scheduling output, None when the algorithm has no scheduling head."""
+    D = M + N
+    if algo == "gca":
+        return (D, L)
+    if algo == "td3_prio":
+        return (D,)
+    if algo == "single_td3":
+        return {"round": (L,), "thresh": (D, L), "prio": (D,)}[mapping]
+    return None
+
+
+class Actor(nn.Module):
+    """Dual-branch actor: scheduling branch → sigmoid a_com, control branch → a_ctrl (B, N).
+
+    Parameters
+    ----------
+    com : tuple or None
+        Shape of a_com (see :func:`com_shape`).
+    control_output : str
+        ``linear`` u = u_scale·h; ``tanh`` u = u_max·tanh(h); ``residual``
+        u = −F x̂ + u_scale·tanh(h); ``gain`` u = −(F + g_scale ⊙ tanh(H(s))) x̂;
+        ``fixed`` u = −F x̂ (no control branch: td3_prio+lqr / +modified_lqr).
+    cascade : bool
+        The control branch sees [features, a_com] (gradient flows into the scheduling branch).
+    shared : bool
+        single_td3: one trunk with both heads instead of two branches.
+    F : tensor (N, K)
+        Base gain of ``residual``, ``gain`` and ``fixed``.
+    g_scale : tensor (N, K)
+        Bound of the gain correction of ``gain``.
+    """
+
+    def __init__(self, K, M, N, L, *, com, control_output="linear", cascade=True,
+                 layernorm=True, hidden=(300, 200, 100), use_aoi=False, shared=False,
+                 x_scale=1.0, p_scale=1.0, u_scale=1.0, u_max=100.0, F=None, g_scale=None):
+        super().__init__()
+        self.K, self.M, self.N, self.L = K, M, N, L
+        self.com = tuple(com) if com is not None else None
+        self.n_com = math.prod(self.com) if self.com else 0
+        self.control_output = control_output
+        self.cascade = bool(cascade and self.com is not None and not shared)
+        self.shared = shared
+        self.use_aoi = use_aoi
+        self.features = Features(K, M, N, L, x_scale, p_scale, u_scale, use_aoi)
+        self.register_buffer("u_scale", torch.tensor(float(u_scale)))
+        self.register_buffer("u_max", torch.tensor(float(u_max)))
+        F = torch.zeros(N, K) if F is None else torch.as_tensor(F, dtype=torch.float32)
+        self.register_buffer("F", F.clone())
+        g = torch.ones(N, K) if g_scale is None else torch.as_tensor(g_scale, dtype=torch.float32)
+        self.register_buffer("g_scale", g.clone())
+        n_ctrl = {"gain": N * K, "fixed": 0}.get(control_output, N)
+        self.n_ctrl = n_ctrl
+        fd = self.features.dim
+        if shared:
+            self.trunk = mlp(fd, hidden[:-1], hidden[-1], layernorm)
+            self.trunk_act = nn.Sequential(nn.LayerNorm(hidden[-1]) if layernorm
+                                           else nn.Identity(), nn.ReLU())
+            self.com_head = nn.Linear(hidden[-1], self.n_com) if self.n_com else None
+            self.ctrl_head = nn.Linear(hidden[-1], n_ctrl) if n_ctrl else None
+            last = self.ctrl_head
+        else:
+            self.com_branch = mlp(fd, hidden, self.n_com, layernorm) if self.n_com else None
+            n_in = fd + (self.n_com if self.cascade else 0)
+            self.ctrl_branch = mlp(n_in, hidden, n_ctrl, layernorm) if n_ctrl else None
+            last = self.ctrl_branch[-1] if n_ctrl else None
+        if last is not None and control_output in ("gain", "residual"):
+            # start exactly at the base gain
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
+
+    def forward(self, x_hat, P, u_prev, csi, aoi=None):
+        """Raw float32 state → (a_com (B, *com) in [0, 1], a_ctrl (B, N) in actuator units)."""
+        B = x_hat.shape[0]
+        f = self.features(x_hat, P, u_prev, csi, aoi)
+        if self.shared:
+            z = self.trunk_act(self.trunk(f))
+            logits = self.com_head(z) if self.com_head is not None else None
+            h = self.ctrl_head(z) if self.ctrl_head is not None else None
+        else:
+            logits = self.com_branch(f) if self.com_branch is not None else None
+            h = None
+            if self.ctrl_branch is not None:
+                g = torch.cat([f, torch.sigmoid(logits)], dim=1) if self.cascade else f
+                h = self.ctrl_branch(g)
+        if logits is None:
+            a_com = x_hat.new_zeros((B, self.M + self.N, self.L))
+        else:
+            a_com = torch.sigmoid(logits).reshape((B,) + self.com)
+        return a_com, self._control(h, x_hat)
+
+    def _control(self, h, x_hat):
+        co = self.control_output
+        if co == "linear":
+            return self.u_scale * h
+        if co == "tanh":
+            return self.u_max * torch.tanh(h)
+        if co == "residual":
+            return -x_hat @ self.F.T + self.u_scale * torch.tanh(h)
+        if co == "gain":
+            Fs = self.F + self.g_scale * torch.tanh(h.reshape(-1, self.N, self.K))
+            return -torch.einsum("bnk,bk->bn", Fs, x_hat)
+        return -x_hat @ self.F.T  # fixed
+
+
+class TwinCritic(nn.Module):
+    """Q1, Q2 over [features(s), a_com, asinh(a_ctrl ⊙ d_c / u_scale)].
+
+    With ``baseline`` each Q is −scale·[c(s, u) + β x̂'ᵀ S x̂'] + NN, x̂' = A x̂ + B u,
+    u = a_ctrl ⊙ d_c: the one-step cost and a quadratic value of the next prior,
+    so the control part of ∂Q/∂u starts at the LQR gradient and the network
+    only learns the residual (covariance, scheduling, losses).
+    """
+
+    def __init__(self, K, M, N, L, *, n_com, layernorm=True, hidden=(300, 200, 100),
+                 use_aoi=False, x_scale=1.0, p_scale=1.0, u_scale=1.0, baseline=None):
+        super().__init__()
+        self.features = Features(K, M, N, L, x_scale, p_scale, u_scale, use_aoi)
+        n_in = self.features.dim + n_com + N
+        self.q1 = mlp(n_in, hidden, 1, layernorm)
+        self.q2 = mlp(n_in, hidden, 1, layernorm)
+        self.register_buffer("u_scale", torch.tensor(float(u_scale)))
+        self.has_baseline = baseline is not None
+        if baseline is not None:
+            for k in ("A", "B", "Q", "R", "S"):
+                self.register_buffer(k, torch.as_tensor(baseline[k], dtype=torch.float32))
+            self.beta = float(baseline["beta"])
+            self.scale = float(baseline["scale"])
+
+    def forward(self, state, a_com, u):
+        """state: dict of raw float32 tensors; a_com (B, *com); u = a_ctrl ⊙ d_c (B, N)."""
+        x_hat = state["x_hat"]
+        B = x_hat.shape[0]
+        f = self.features(x_hat, state["P"], state["u_prev"], state["csi"], state.get("aoi"))
+        z = torch.cat([f, a_com.reshape(B, -1), torch.asinh(u / self.u_scale)], dim=1)
+        q1, q2 = self.q1(z)[:, 0], self.q2(z)[:, 0]
+        if self.has_baseline:
+            b = self.baseline(state, u)
+            q1, q2 = q1 + b, q2 + b
+        return q1, q2
+
+    def baseline(self, state, u):
+        x = torch.clamp(state["x_hat"], -X_CLAMP, X_CLAMP)
+        u = torch.clamp(u, -X_CLAMP, X_CLAMP)
+        P = torch.clamp(state["P"], -X_CLAMP, X_CLAMP)
+        c = ((x @ self.Q) * x).sum(1) + torch.einsum("ij,bji->b", self.Q, P)
+        c = c + ((u @ self.R) * u).sum(1)
+        xn = x @ self.A.T + u @ self.B.T
+        return -self.scale * (c + self.beta * ((xn @ self.S) * xn).sum(1))
