@@ -125,6 +125,84 @@ def cmd_report(args) -> int:
     return 0
 
 
+def _transport(args, sc):
+    from .transports import HttpTransport, InprocTransport, ZenohTransport
+
+    if args.transport == "http":
+        return HttpTransport(args.url, timeout_s=args.timeout_ms / 1e3, token=args.token)
+    if args.transport == "zenoh":
+        return ZenohTransport(args.connect, create_url=args.url,
+                              lockstep_timeout_s=None if args.pacing else args.timeout_ms / 1e3)
+    return InprocTransport()
+
+
+def cmd_run(args) -> int:
+    from .harness import Harness, summary
+
+    sc = load(scenario_path(args.scenario))
+    tr = _transport(args, sc)
+    h = Harness(sc, tr, n_plants=args.plants, seed=args.seed, slot_ms=args.slot_ms,
+                pacing=args.pacing)
+    spec = {"scenario": args.scenario, "policy": args.policy, "seed": args.seed,
+            "slot_ms": args.slot_ms}
+    if args.model:
+        spec["model"] = args.model
+    try:
+        for pid in h.ids:
+            tr.create(pid, {**spec, "_M": sc.M, "_N": sc.N} if args.transport == "zenoh"
+                      else spec)
+    except Exception as e:  # the service is down or refused the plant
+        print(f"error: cannot create the plants: {e}", file=sys.stderr)
+        tr.close()
+        return 1
+    runs = h.run(args.slots)
+    tr.close()
+    rep = summary(runs, args.slots)
+    rep.update({"transport": args.transport, "policy": args.policy, "scenario": sc.name,
+                "seed": args.seed, "slot_ms": args.slot_ms})
+    if args.plot:
+        from .plots import plot_run
+
+        plot_run(runs, args.plot, args.slot_ms)
+    if args.json:
+        print(json.dumps(rep))
+    else:
+        lat = rep["latency_ms"]
+        print(f"{args.transport}: {rep['plants']} plant(s) × {args.slots} slots, policy "
+              f"{args.policy}, seed {args.seed}")
+        print(f"  J_true {_fmt(rep['J_true'])}   J_est {_fmt(rep['J_est'])}")
+        if lat["p50"] is not None:
+            print(f"  latency ms: p50 {lat['p50']:.3f}  p95 {lat['p95']:.3f}  "
+                  f"p99 {lat['p99']:.3f}  max {lat['max']:.3f}")
+        print(f"  deadline misses {rep['deadline_misses']}, missed slots {rep['missed_slots']}, "
+              f"fallback replies {rep['fallbacks']}")
+        for e in rep["errors"][:10]:
+            print(f"  {e}")
+    return 1 if rep["missed_slots"] else 0
+
+
+def cmd_load(args) -> int:
+    from .load import ramp
+
+    if args.transport != "http":
+        print("error: the zenoh load test is not implemented yet; use --transport http",
+              file=sys.stderr)
+        return 2
+    path = str(scenario_path(args.scenario))
+    load(path)  # refuse a bad scenario before any traffic
+    res = ramp(args.url, path, args.policy, args.seed, args.slots, args.slot_ms, args.start,
+               args.step, args.max_plants, args.workers, args.service_pid, args.token,
+               args.budget_s, log=(lambda *_: None) if args.json else print)
+    res.update({"transport": args.transport, "slot_ms": args.slot_ms, "policy": args.policy,
+                "scenario": args.scenario})
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"capacity: {res['capacity']} plants at {args.slot_ms} ms slots over "
+              f"{args.transport}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sim", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -148,6 +226,43 @@ def main(argv=None) -> int:
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--out", default="docs/results")
     rp.set_defaults(fn=cmd_report)
+    rn = sub.add_parser("run", help="drive a running service in real time")
+    rn.add_argument("--transport", choices=["inproc", "http", "zenoh"], default="http")
+    rn.add_argument("--url", default="http://127.0.0.1:8000",
+                    help="service HTTP address (zenoh: used to create the plants)")
+    rn.add_argument("--connect", default="tcp/127.0.0.1:7447", help="zenoh endpoint")
+    rn.add_argument("--token", default=None, help="bearer token of the service")
+    rn.add_argument("--scenario", default="L5-N5-M5")
+    rn.add_argument("--policy", default="gca")
+    rn.add_argument("--model", default=None, help="model file name for the plants")
+    rn.add_argument("--plants", type=int, default=1)
+    rn.add_argument("--slots", type=int, default=1000)
+    rn.add_argument("--slot-ms", type=float, default=10.0)
+    rn.add_argument("--timeout-ms", type=float, default=2000.0,
+                    help="give up on a reply after this long (lock-step)")
+    rn.add_argument("--seed", type=int, default=0)
+    rn.add_argument("--no-pacing", dest="pacing", action="store_false",
+                    help="run slots back to back instead of at --slot-ms")
+    rn.add_argument("--plot", default=None, help="write a PNG of state norm, cost, latency")
+    rn.add_argument("--json", action="store_true")
+    rn.set_defaults(fn=cmd_run)
+    ld = sub.add_parser("load", help="ramp plants until deadline misses pass 0.1 %%")
+    ld.add_argument("--transport", choices=["http", "zenoh"], default="http")
+    ld.add_argument("--url", default="http://127.0.0.1:8000")
+    ld.add_argument("--token", default=None)
+    ld.add_argument("--scenario", default="L5-N5-M5")
+    ld.add_argument("--policy", default="gca")
+    ld.add_argument("--seed", type=int, default=0)
+    ld.add_argument("--slots", type=int, default=300, help="slots per stage")
+    ld.add_argument("--slot-ms", type=float, default=10.0)
+    ld.add_argument("--start", type=int, default=5)
+    ld.add_argument("--step", type=int, default=5)
+    ld.add_argument("--max-plants", type=int, default=200)
+    ld.add_argument("--workers", type=int, default=2, help="load-generator processes")
+    ld.add_argument("--service-pid", type=int, default=None, help="to report the service CPU")
+    ld.add_argument("--budget-s", type=float, default=300.0, help="stop ramping after this")
+    ld.add_argument("--json", action="store_true")
+    ld.set_defaults(fn=cmd_load)
     args = ap.parse_args(argv)
     if getattr(args, "episodes", 1) < 1:
         ap.error("--episodes must be >= 1")

@@ -1,0 +1,164 @@
+"""Hardware-in-the-loop stand-in: the simulator owns the true plants and the radio and drives a
+running edge controller slot by slot.
+
+Per slot t and plant: the access point reports G(t) with the packets of slot
+t−1 that got through; the controller answers the assignment and commands; only
+assigned devices transmit, success drawn from ε on the assigned channel;
+actuators apply the commands that decoded. A reply that does not come (service
+down, timeout, garbage) counts as a missed slot: nobody transmits and the
+actuators apply nothing. Transports live in :mod:`sim.transports`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from wncs.matching import from_channels
+from wncs.scenario import Scenario
+
+from .env import EVAL, PlantRadio
+
+
+class ReplyError(ValueError):
+    """A reply that does not fit the plant (wrong slot, shapes, channels)."""
+
+
+def parse_reply(reply: dict, slot: int, sc: Scenario):
+    """Assignment D (M+N, L) and commands u (N,) from a step reply; raises ReplyError."""
+    try:
+        if reply["slot"] != slot:
+            raise ReplyError(f"reply for slot {reply['slot']}, expected {slot}")
+        ch = list(reply["sensor_channels"]) + list(reply["actuator_channels"])
+        if len(ch) != sc.D:
+            raise ReplyError(f"{len(ch)} channel entries, expected M+N = {sc.D}")
+        chans = np.array([-1 if c is None else int(c) for c in ch])
+        if np.any(chans >= sc.L) or np.any(chans < -1):
+            raise ReplyError("channel index out of range")
+        used = chans[chans >= 0]
+        if used.size != np.unique(used).size:
+            raise ReplyError("two devices on one channel")
+        u = np.zeros(sc.N)
+        for c in reply["commands"]:
+            n = int(c["actuator"])
+            if not 0 <= n < sc.N or chans[sc.M + n] < 0:
+                raise ReplyError(f"command for actuator {n}, which has no channel")
+            u[n] = float(c["u"])
+        est = reply.get("estimate") or {}
+        j_est = float(est.get("state_cost", np.nan)) + float(est.get("estimation_cost", np.nan))
+        return from_channels(chans, sc.L), u, j_est
+    except (KeyError, TypeError, ValueError) as e:
+        if isinstance(e, ReplyError):
+            raise
+        raise ReplyError(f"malformed reply ({type(e).__name__}: {e})") from None
+
+
+@dataclass
+class PlantRun:
+    """Per-plant record of a run."""
+
+    plant_id: str
+    true_cost: list = field(default_factory=list)
+    est_cost: list = field(default_factory=list)
+    latency_ms: list = field(default_factory=list)
+    missed: int = 0
+    deadline_misses: int = 0
+    errors: list = field(default_factory=list)
+    fallbacks: int = 0
+    state_norm: list = field(default_factory=list)
+
+
+class Harness:
+    """Drives ``n_plants`` plants through a transport, in lock-step or paced in real time."""
+
+    def __init__(self, scenario: Scenario, transport, n_plants: int = 1, seed: int = 0,
+                 slot_ms: float = 10.0, pacing: bool = True, faults=None):
+        self.sc = scenario
+        self.transport = transport
+        self.n = n_plants
+        self.seed = seed
+        self.slot_ms = slot_ms
+        self.pacing = pacing
+        self.faults = faults
+        self.radio = PlantRadio(scenario, n_plants)
+        self.ids = ["default" if n_plants == 1 and transport.default_plant else f"plant{i}"
+                    for i in range(n_plants)]
+
+    def run(self, slots: int, on_slot=None) -> list[PlantRun]:
+        sc = self.sc
+        self.radio.reset(self.seed, np.arange(self.n), EVAL)
+        runs = [PlantRun(pid) for pid in self.ids]
+        meas = [[] for _ in range(self.n)]
+        acks = [[] for _ in range(self.n)]
+        t_start = time.perf_counter()
+        deadline_s = self.slot_ms / 1e3
+        for s in range(slots):
+            if self.pacing:
+                wait = t_start + s * deadline_s - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
+            csi = self.radio.csi
+            D = np.zeros((self.n, sc.D, sc.L), dtype=bool)
+            u = np.zeros((self.n, sc.N))
+            j_est = np.full(self.n, np.nan)
+            for i, pid in enumerate(self.ids):
+                body = {"slot": s, "csi": csi[i].tolist(), "measurements": meas[i],
+                        "acks": acks[i]}
+                t0 = time.perf_counter()
+                try:
+                    reply = self.transport.step(pid, body, deadline_s)
+                    dt = time.perf_counter() - t0
+                    runs[i].latency_ms.append(dt * 1e3)
+                    D[i], u[i], j_est[i] = parse_reply(reply, s, sc)
+                    if reply.get("fallback"):
+                        runs[i].fallbacks += 1
+                    if dt > deadline_s or not reply.get("deadline_met", True):
+                        runs[i].deadline_misses += 1
+                except Exception as e:  # any failure of the far side is a missed slot
+                    runs[i].missed += 1
+                    runs[i].errors.append((s, f"{type(e).__name__}: {e}"))
+                    D[i] = False
+                    u[i] = 0.0
+            delivered, _, y = self.radio.transmit(D)
+            acked = delivered[:, sc.M:]
+            u_rx = np.where(acked, u, 0.0)
+            x = self.radio.x
+            tc = np.einsum("bi,ij,bj->b", x, sc.Q, x) + np.einsum("bi,ij,bj->b", u_rx, sc.R, u_rx)
+            ctrl = np.einsum("bi,ij,bj->b", u_rx, sc.R, u_rx)
+            for i in range(self.n):
+                runs[i].true_cost.append(float(tc[i]))
+                runs[i].est_cost.append(float(j_est[i] + ctrl[i]))
+                runs[i].state_norm.append(float(np.linalg.norm(x[i])))
+                meas[i] = [{"sensor": int(m), "value": float(y[i, m])}
+                           for m in np.flatnonzero(delivered[i, : sc.M])]
+                acks[i] = [int(n) for n in np.flatnonzero(acked[i])]
+            self.radio.advance(u_rx)
+            if on_slot is not None:
+                on_slot(s, runs)
+        return runs
+
+
+def summary(runs: list[PlantRun], slots: int) -> dict:
+    """The report of SPEC §6: J_true, J_est, latency percentiles, misses, drops."""
+    lat = np.concatenate([np.asarray(r.latency_ms) for r in runs]) if runs else np.array([])
+    tc = np.array([np.mean(r.true_cost) for r in runs])
+    ec = np.array([np.nanmean(r.est_cost) if np.isfinite(r.est_cost).any() else np.nan
+                   for r in runs])
+
+    def pct(q):
+        return float(np.percentile(lat, q)) if lat.size else None
+
+    return {
+        "plants": len(runs), "slots": slots,
+        "J_true": float(tc.mean()), "J_est": float(np.nanmean(ec)) if np.isfinite(ec).any()
+        else None,
+        "latency_ms": {"p50": pct(50), "p95": pct(95), "p99": pct(99),
+                       "max": float(lat.max()) if lat.size else None},
+        "deadline_misses": int(sum(r.deadline_misses for r in runs)),
+        "missed_slots": int(sum(r.missed for r in runs)),
+        "fallbacks": int(sum(r.fallbacks for r in runs)),
+        "dropped": int(sum(r.missed for r in runs)),
+        "errors": [f"{r.plant_id} slot {s}: {m}" for r in runs for s, m in r.errors[:5]],
+    }

@@ -1,0 +1,190 @@
+"""Load test: ramp the number of plants against one service until deadlines go.
+
+Each plant has its own id, devices and radio. Plants are spread over worker
+processes; each worker drives its plants with asyncio over raw keep-alive
+HTTP/1.1 connections (one per plant) or over zenoh queries, paced at the slot
+period. A step counts as a deadline miss when its reply comes later than the
+slot budget or says ``deadline_met: false``. The capacity is the largest plant
+count whose misses stay at or below 0.1 % and whose p99 latency stays within
+the slot. Loopback only; every stage is bounded in slots and time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import multiprocessing as mp
+import os
+import resource
+import time
+
+import numpy as np
+
+MISS_LIMIT = 0.001
+
+
+def _cpu_s(pid: int | None = None) -> float:
+    """User + system CPU seconds of a process (this one when pid is None)."""
+    if pid is None:
+        r = resource.getrusage(resource.RUSAGE_SELF)
+        return r.ru_utime + r.ru_stime
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            parts = f.read().rsplit(")", 1)[1].split()
+        return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
+    except OSError:
+        return float("nan")
+
+
+async def _http_plant(host, port, pid, sc, seed, episode, slots, slot_s, t0, out, token):
+    from wncs.matching import from_channels
+
+    from .env import EVAL, PlantRadio
+
+    radio = PlantRadio(sc, 1)
+    radio.reset(seed, [episode], EVAL)
+    reader, writer = await asyncio.open_connection(host, port)
+    auth = f"Authorization: Bearer {token}\r\n" if token else ""
+
+    async def call(method, path, body):
+        data = json.dumps(body).encode()
+        writer.write(f"{method} {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: "
+                     f"application/json\r\n{auth}Content-Length: {len(data)}\r\n\r\n".encode()
+                     + data)
+        status = int((await reader.readline()).split()[1])
+        length = 0
+        while True:
+            line = await reader.readline()
+            if line in (b"\r\n", b""):
+                break
+            k, _, v = line.decode().partition(":")
+            if k.lower() == "content-length":
+                length = int(v)
+        payload = await reader.readexactly(length)
+        if status >= 400:
+            raise RuntimeError(f"HTTP {status}: {payload[:200]!r}")
+        return json.loads(payload)
+
+    await call("PUT", f"/v1/plants/{pid}", {"scenario": sc.name, "policy": out["policy"],
+                                            "seed": seed, "slot_ms": slot_s * 1e3})
+    meas, acks = [], []
+    lat = []
+    misses = errors = 0
+    for s in range(slots):
+        wait = t0 + s * slot_s - time.perf_counter()
+        if wait > 0:
+            await asyncio.sleep(wait)
+        body = {"slot": s, "csi": radio.csi[0].tolist(), "measurements": meas, "acks": acks}
+        ts = time.perf_counter()
+        try:
+            rep = await call("POST", f"/v1/plants/{pid}/step", body)
+        except Exception:
+            errors += 1
+            reader, writer = await asyncio.open_connection(host, port)
+            D = np.zeros((1, sc.D, sc.L), dtype=bool)
+            u = np.zeros((1, sc.N))
+        else:
+            dt = time.perf_counter() - ts
+            lat.append(dt * 1e3)
+            if dt > slot_s or not rep.get("deadline_met", True):
+                misses += 1
+            ch = [(-1 if c is None else c) for c in
+                  rep["sensor_channels"] + rep["actuator_channels"]]
+            D = from_channels(np.array(ch), sc.L)[None]
+            u = np.zeros((1, sc.N))
+            for c in rep["commands"]:
+                u[0, c["actuator"]] = c["u"]
+        delivered, _, y = radio.transmit(D)
+        acked = delivered[:, sc.M:]
+        u_rx = np.where(acked, u, 0.0)
+        meas = [{"sensor": int(m), "value": float(y[0, m])}
+                for m in np.flatnonzero(delivered[0, : sc.M])]
+        acks = [int(n) for n in np.flatnonzero(acked[0])]
+        radio.advance(u_rx)
+    writer.close()
+    return lat, misses, errors
+
+
+def _worker(args):
+    (host, port, plant_ids, scenario_path, policy, seed, slots, slot_ms, t0, token) = args
+    from wncs.scenario import load
+
+    sc = load(scenario_path)
+    c0 = _cpu_s()
+
+    async def main():
+        out = {"policy": policy}
+        tasks = [_http_plant(host, port, pid, sc, seed, ep, slots, slot_ms / 1e3, t0, out, token)
+                 for ep, pid in plant_ids]
+        return await asyncio.gather(*tasks, return_exceptions=True)
+
+    res = asyncio.run(main())
+    lat, misses, errors = [], 0, 0
+    for r in res:
+        if isinstance(r, BaseException):
+            errors += slots
+            continue
+        lat += r[0]
+        misses += r[1]
+        errors += r[2]
+    return lat, misses, errors, _cpu_s() - c0
+
+
+def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, workers,
+          service_pid=None, token=None, offset=0):
+    """Run one load stage of ``n_plants`` plants for ``slots`` slots; returns its figures."""
+    workers = max(1, min(workers, n_plants))
+    groups = [[] for _ in range(workers)]
+    for i in range(n_plants):
+        groups[i % workers].append((offset + i, f"load{offset + i}"))
+    t0 = time.perf_counter() + 0.5 + 0.02 * n_plants  # time for every plant to be created
+    svc0 = _cpu_s(service_pid) if service_pid else float("nan")
+    w0 = time.perf_counter()
+    ctx = mp.get_context("fork")
+    with ctx.Pool(workers) as pool:
+        res = pool.map(_worker, [(host, port, g, scenario_path, policy, seed, slots, slot_ms,
+                                  t0, token) for g in groups])
+    wall = time.perf_counter() - w0
+    lat = np.concatenate([np.asarray(r[0]) for r in res]) if res else np.array([])
+    steps = n_plants * slots
+    misses = sum(r[1] for r in res) + sum(r[2] for r in res)
+    return {
+        "plants": n_plants, "slots": slots, "steps": steps,
+        "miss_rate": misses / steps,
+        "errors": int(sum(r[2] for r in res)),
+        "p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
+        "p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
+        "steps_per_s": steps / wall,
+        "client_cpu_s": float(sum(r[3] for r in res)),
+        "service_cpu_s": _cpu_s(service_pid) - svc0 if service_pid else None,
+        "wall_s": wall,
+    }
+
+
+def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_ms: float,
+         start: int, step: int, max_plants: int, workers: int, service_pid=None, token=None,
+         budget_s: float = 300.0, log=print):
+    """Stages of growing size until a stage fails; the capacity is the last one that held."""
+    from urllib.parse import urlparse
+
+    u = urlparse(url)
+    host, port = u.hostname or "127.0.0.1", u.port or 80
+    stages, capacity, n, offset = [], 0, start, 0
+    t_end = time.perf_counter() + budget_s
+    while n <= max_plants and time.perf_counter() < t_end:
+        st = stage(host, port, n, scenario_path, policy, seed, slots, slot_ms, workers,
+                   service_pid, token, offset)
+        offset += n
+        ok = st["miss_rate"] <= MISS_LIMIT and (st["p99_ms"] or 1e9) <= slot_ms
+        st["held"] = ok
+        stages.append(st)
+        log(f"{n:>4} plants: misses {100 * st['miss_rate']:.2f} %, p50 {st['p50_ms']:.2f} ms, "
+            f"p99 {st['p99_ms']:.2f} ms, {st['steps_per_s']:.0f} steps/s, client CPU "
+            f"{st['client_cpu_s']:.1f} s, service CPU "
+            f"{st['service_cpu_s'] if st['service_cpu_s'] is not None else float('nan'):.1f} s "
+            f"{'held' if ok else 'FAILED'}")
+        if not ok:
+            break
+        capacity = n
+        n += step
+    return {"capacity": capacity, "stages": stages}

@@ -1,0 +1,204 @@
+"""Ways to reach the edge controller: in-process, HTTP (lean keep-alive client), zenoh.
+
+Every transport has ``create(plant_id, spec)`` (PUT /v1/plants/{id}), ``step(plant_id,
+body, deadline_s) -> reply dict`` and ``close()``. A failure raises; the harness
+counts it as a missed slot.
+"""
+
+from __future__ import annotations
+
+import http.client
+import json
+import threading
+import time
+from urllib.parse import urlparse
+
+
+class TransportError(RuntimeError):
+    """The service did not answer, or answered with an error status."""
+
+
+class HttpTransport:
+    """Plain ``http.client`` keep-alive connection: far leaner than a full client library."""
+
+    default_plant = True
+
+    def __init__(self, url: str = "http://127.0.0.1:8000", timeout_s: float = 2.0,
+                 token: str | None = None):
+        u = urlparse(url)
+        self.host, self.port = u.hostname or "127.0.0.1", u.port or 80
+        self.timeout_s = timeout_s
+        self.headers = {"Content-Type": "application/json", "Connection": "keep-alive"}
+        if token:
+            self.headers["Authorization"] = f"Bearer {token}"
+        self._local = threading.local()
+
+    def _conn(self):
+        c = getattr(self._local, "conn", None)
+        if c is None:
+            c = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout_s)
+            self._local.conn = c
+        return c
+
+    def request(self, method: str, path: str, body: dict | None = None):
+        data = None if body is None else json.dumps(body).encode()
+        for attempt in (0, 1):  # one reconnect when a kept-alive connection went stale
+            c = self._conn()
+            try:
+                c.request(method, path, body=data, headers=self.headers)
+                r = c.getresponse()
+                raw = r.read()
+                break
+            except (OSError, http.client.HTTPException) as e:
+                c.close()
+                self._local.conn = None
+                if attempt:
+                    raise TransportError(f"{method} {path}: {type(e).__name__}: {e}") from None
+        try:
+            payload = json.loads(raw) if raw else None
+        except ValueError:
+            raise TransportError(f"{method} {path}: HTTP {r.status}, body is not JSON") from None
+        if r.status >= 400:
+            detail = payload.get("detail") if isinstance(payload, dict) else payload
+            raise TransportError(f"{method} {path}: HTTP {r.status}: {detail}")
+        return payload
+
+    def create(self, plant_id: str, spec: dict):
+        return self.request("PUT", f"/v1/plants/{plant_id}", spec)
+
+    def step(self, plant_id: str, body: dict, deadline_s: float):
+        return self.request("POST", f"/v1/plants/{plant_id}/step", body)
+
+    def close(self):
+        c = getattr(self._local, "conn", None)
+        if c is not None:
+            c.close()
+
+
+class InprocTransport:
+    """Calls the service's controller core directly (no network), for reference runs."""
+
+    default_plant = True
+
+    def __init__(self, plants=None):
+        from service.inproc import InprocService
+
+        self.svc = plants or InprocService()
+
+    def create(self, plant_id: str, spec: dict):
+        return self.svc.create(plant_id, spec)
+
+    def step(self, plant_id: str, body: dict, deadline_s: float):
+        return self.svc.step(plant_id, body)
+
+    def close(self):
+        pass
+
+
+class ZenohTransport:
+    """Per-device zenoh messages on the SPEC §5 keys.
+
+    The access point publishes ``wncs/{plant}/csi``; every sensor publishes its
+    packet on ``wncs/{plant}/sensor/{m}`` and every actuator its ACK on
+    ``wncs/{plant}/ack/{n}`` (all of slot t−1's packets before slot t's CSI);
+    the simulator listens on ``wncs/{plant}/schedule`` and every actuator on
+    ``wncs/{plant}/actuator/{n}/cmd``. A schedule, or an actuator's command,
+    that has not arrived by the deadline counts as missed: that actuator applies
+    nothing. Plants are created over HTTP (``create_url``) or the queryable-less
+    default of the service.
+    """
+
+    default_plant = True
+
+    def __init__(self, connect: str = "tcp/127.0.0.1:7447", create_url: str | None = None,
+                 lockstep_timeout_s: float | None = None):
+        import zenoh
+
+        self.zenoh = zenoh
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps("client" if connect else "peer"))
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps([connect]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        self.session = zenoh.open(conf)
+        self.http = HttpTransport(create_url) if create_url else None
+        self.lockstep_timeout_s = lockstep_timeout_s
+        self._plants = {}
+
+    def create(self, plant_id: str, spec: dict):
+        out = self.http.create(plant_id, spec) if self.http else None
+        self._open(plant_id, spec.get("_N"), spec.get("_M"))
+        return out
+
+    def _open(self, plant_id, N, M):
+        z = self.session
+        st = {"cond": threading.Condition(), "schedule": {}, "cmd": {}, "pub": {}}
+        key = f"wncs/{plant_id}"
+
+        def on_schedule(sample):
+            try:
+                msg = json.loads(sample.payload.to_bytes())
+            except ValueError:
+                return
+            with st["cond"]:
+                st["schedule"][msg.get("slot")] = msg
+                st["cond"].notify_all()
+
+        def on_cmd(n):
+            def cb(sample):
+                try:
+                    msg = json.loads(sample.payload.to_bytes())
+                except ValueError:
+                    return
+                with st["cond"]:
+                    st["cmd"].setdefault(msg.get("slot"), {})[n] = float(msg["u"])
+                    st["cond"].notify_all()
+            return cb
+
+        st["subs"] = [z.declare_subscriber(f"{key}/schedule", on_schedule)]
+        st["subs"] += [z.declare_subscriber(f"{key}/actuator/{n}/cmd", on_cmd(n))
+                       for n in range(N)]
+        st["pub"]["csi"] = z.declare_publisher(f"{key}/csi")
+        st["pub"]["sensor"] = [z.declare_publisher(f"{key}/sensor/{m}") for m in range(M)]
+        st["pub"]["ack"] = [z.declare_publisher(f"{key}/ack/{n}") for n in range(N)]
+        self._plants[plant_id] = st
+        time.sleep(0.2)  # let the declarations reach the router
+
+    def step(self, plant_id: str, body: dict, deadline_s: float):
+        st = self._plants[plant_id]
+        s = body["slot"]
+        for m in body["measurements"]:
+            st["pub"]["sensor"][m["sensor"]].put(json.dumps(
+                {"slot": s - 1, "value": m["value"]}))
+        for n in body["acks"]:
+            st["pub"]["ack"][n].put(json.dumps({"slot": s - 1}))
+        st["pub"]["csi"].put(json.dumps({"slot": s, "csi": body["csi"]}))
+        wait = self.lockstep_timeout_s or deadline_s
+        end = time.perf_counter() + wait
+        with st["cond"]:
+            while True:
+                sched = st["schedule"].get(s)
+                if sched is not None:
+                    need = [c["actuator"] for c in sched.get("commands", [])]
+                    got = st["cmd"].get(s, {})
+                    if all(n in got for n in need):
+                        break
+                left = end - time.perf_counter()
+                if left <= 0:
+                    raise TransportError(f"slot {s}: no schedule and commands within "
+                                         f"{wait * 1e3:.1f} ms")
+                st["cond"].wait(left)
+            st["schedule"].pop(s, None)
+            cmds = st["cmd"].pop(s, {})
+            for old in [k for k in st["schedule"] if k is not None and k < s]:
+                st["schedule"].pop(old)
+        # actuators act on the commands they received on their own keys
+        sched = dict(sched)
+        sched["commands"] = [{"actuator": n, "u": u} for n, u in sorted(cmds.items())]
+        return sched
+
+    def close(self):
+        for st in self._plants.values():
+            for s in st["subs"]:
+                s.undeclare()
+        self.session.close()
