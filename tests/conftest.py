@@ -14,8 +14,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
 DEFAULT = SCENARIOS / "L5-N5-M5.json"
 
-settings.register_profile("default", deadline=None, max_examples=40)
-settings.load_profile("default")
+settings.register_profile("wncs", deadline=None, max_examples=40)
+settings.load_profile("wncs")
 
 
 @pytest.fixture(scope="session")

@@ -107,7 +107,7 @@ def test_zero_prior_first_slot():
 def test_subset_equals_textbook_on_reduced_rows():
     rng, A, B, C, W, V = system(4, K=4, M=4)
     K, M = A.shape[0], C.shape[0]
-    for trial in range(30):
+    for _ in range(30):
         r = rng.random(M) < 0.5
         x, P, y = rng.standard_normal(K), random_spd(rng, K), rng.standard_normal(M)
         xe, Pe = estimator.update(batch(x), batch(P), batch(y), batch(r), C, V)
@@ -184,13 +184,14 @@ def test_long_run_random_arrivals_matches_textbook_and_stays_psd(seed, masks):
 
 
 @given(seed=st.integers(0, 2**16), p=st.floats(0.0, 1.0))
-def test_covariance_psd_batched_long_run(seed, p):
-    """400 slots, 8 plants with Bernoulli(p) arrivals: P stays symmetric PSD."""
+def test_covariance_psd_batched_episode(seed, p):
+    """An episode (100 slots), 8 plants with Bernoulli(p) arrivals: P stays symmetric PSD
+    to a tolerance relative to its current size."""
     sc = scn.generate(3, 3, 2, 3, seed=3)
     rng = np.random.default_rng(seed)
     Bt, K, M, N = 8, sc.K, sc.M, sc.N
     xh, P = np.zeros((Bt, K)), np.zeros((Bt, K, K))
-    for _ in range(400):
+    for _ in range(100):
         r = rng.random((Bt, M)) < p
         y = rng.standard_normal((Bt, M))
         xh, P = estimator.step(xh, P, y, r, np.zeros((Bt, N)), sc.A, sc.B, sc.C, sc.V, sc.W)
@@ -198,6 +199,27 @@ def test_covariance_psd_batched_long_run(seed, p):
         ev = np.linalg.eigvalsh(P)
         assert np.all(np.isfinite(ev))
         assert np.all(ev.min(axis=1) >= -1e-9 * np.maximum(1.0, ev.max(axis=1)))
+
+
+@given(seed=st.integers(0, 2**16), p=st.floats(0.0, 1.0))
+def test_covariance_psd_batched_long_run(seed, p):
+    """400 slots of an unstable plant. After long outages ‖P‖ reaches 1e20 and more, where
+    float64 cannot resolve eigenvalues below eps·‖P‖; the tolerance is relative to the
+    largest P the plant has carried, whose rounding error an update inherits."""
+    sc = scn.generate(3, 3, 2, 3, seed=3)
+    rng = np.random.default_rng(seed)
+    Bt, K, M, N = 8, sc.K, sc.M, sc.N
+    xh, P = np.zeros((Bt, K)), np.zeros((Bt, K, K))
+    carried = np.ones(Bt)
+    for _ in range(400):
+        r = rng.random((Bt, M)) < p
+        y = rng.standard_normal((Bt, M))
+        xh, P = estimator.step(xh, P, y, r, np.zeros((Bt, N)), sc.A, sc.B, sc.C, sc.V, sc.W)
+        assert np.array_equal(P, np.swapaxes(P, 1, 2))
+        ev = np.linalg.eigvalsh(P)
+        assert np.all(np.isfinite(ev))
+        carried = np.maximum(carried, ev.max(axis=1))
+        assert np.all(ev.min(axis=1) >= -1e-12 * carried)
 
 
 def test_stable_full_arrival_converges_to_riccati():

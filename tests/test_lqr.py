@@ -128,8 +128,11 @@ def test_modified_lqr_fixed_point_and_reference(sc, E):
     assert np.linalg.eigvalsh(S - S0).min() > -1e-8
 
 
-def test_modified_lqr_nondiagonal_weights_fixed_point(sc):
-    A, B, Q, R = weighted(sc, 5)
+def test_modified_lqr_weighted_fixed_point(sc):
+    # SPEC §3's Γ carries Λ̄ R, which is E_Λ[Λ R Λ] only for a diagonal R (the
+    # shipped R = I); Q is a general SPD matrix here, R a non-identity diagonal.
+    A, B, Q, _ = weighted(sc, 5)
+    R = np.diag([0.5, 2.0, 1.3])
     E = np.array([0.3, 0.1, 0.25])
     sol = modified_lqr(A, B, Q, R, BETA, E)
     assert sol.converged
@@ -142,9 +145,11 @@ def test_modified_lqr_nondiagonal_weights_fixed_point(sc):
 def test_modified_lqr_expected_cost_identity(sc):
     """With R diagonal, S is the expected discounted cost-to-go under independent
     Bernoulli(1 − E) actuator deliveries: S = Q + E_Λ[Fᵀ Λ R Λ F + β (A − BΛF)ᵀ S (A − BΛF)]."""
-    A, B, Q, R = sc.A, sc.B, sc.Q, sc.R
+    A, B, Q, _ = weighted(sc, 6)
+    R = np.diag([1.5, 0.7, 1.0])
     E = np.array([0.3, 0.1, 0.2])
     sol = modified_lqr(A, B, Q, R, BETA, E)
+    assert sol.converged
     F, S = sol.F, sol.S
     lam = 1.0 - E
     acc = np.zeros_like(S)

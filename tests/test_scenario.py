@@ -324,3 +324,49 @@ def test_shipped_calibration_chosen_once():
     keys = ("bad_bias", "stay_lo", "stay_hi")
     assert all(k in r for r in recipes for k in keys)
     assert len({tuple(r[k] for k in keys) for r in recipes}) == 1
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def _bad_shape(d):
+    d["B"] = d["B"][:-1]
+    return "B"
+
+
+def _bad_row(d):
+    d["transitions"][0][1][2][2] += 0.25
+    return "transitions"
+
+
+def _bad_nan(d):
+    d["C"][0][1] = math.nan
+    return "C"
+
+
+def _bad_eig(d):
+    d["A"] = (1.3 * np.asarray(d["A"])).tolist()
+    return "A"
+
+
+@pytest.mark.parametrize("spoil", [_bad_shape, _bad_row, _bad_nan, _bad_eig])
+def test_cli_refuses_bad_scenario_one_line(tmp_path, spoil):
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    d = scn.load(SCENARIOS / "L4-N5-M6.json").to_dict()
+    field = spoil(d)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(d))
+    proc = subprocess.run(
+        [sys.executable, "-m", "sim", "evaluate", "--scenario", str(path), "--policy",
+         "round_robin+lqr", "--episodes", "1"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert f"field '{field}'" in lines[0], lines[0]

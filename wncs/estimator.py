@@ -41,7 +41,8 @@ def update(x_hat, P, y, received, C, V):
     S = S + np.eye(C.shape[0])[None] * (1.0 - mask)[:, None, :]
     # K = (solve(S, C_r P))ᵀ
     Kg = np.swapaxes(np.linalg.solve(S, np.swapaxes(PCt, 1, 2)), 1, 2)
-    innov = mask * (y - np.einsum("mk,bk->bm", C, x_hat))
+    # rows not received may hold anything (even NaN): they never enter the update
+    innov = np.where(received, y - np.einsum("mk,bk->bm", C, x_hat), 0.0)
     x_est = x_hat + np.einsum("bkm,bm->bk", Kg, innov)
     # P_est = (I − K C_r) P (I − K C_r)ᵀ + K V_rr Kᵀ
     I_KC = np.eye(P.shape[-1])[None] - Kg @ Cm

@@ -39,8 +39,10 @@ class ModifiedLQR:
 def _gamma(S, B, R, beta, lam, E):
     Mb = B.T @ S @ B
     Lb = np.diag(lam)
-    # Γ = β Λ̄ Mb Λ̄ + β Λ̄ E diag(Mb) + Λ̄ R
-    return beta * Lb @ Mb @ Lb + beta * Lb @ np.diag(E * np.diag(Mb)) + Lb @ R
+    # Γ = β Λ̄ Mb Λ̄ + β Λ̄ E diag(Mb) + E[Λ R Λ], E[Λ R Λ] = Λ̄ R Λ̄ + Λ̄ E diag(R);
+    # the last term is SPEC §3's Λ̄ R whenever R is diagonal, and stays symmetric otherwise.
+    ER = Lb @ R @ Lb + Lb @ np.diag(E * np.diag(R))
+    return beta * Lb @ Mb @ Lb + beta * Lb @ np.diag(E * np.diag(Mb)) + ER
 
 
 def modified_lqr(A, B, Q, R, beta: float, E, tol: float = 1e-10, max_iter: int = 200_000):
