@@ -137,12 +137,48 @@ def _transport(args, sc):
 
 
 def cmd_run(args) -> int:
-    from .harness import Harness, summary
+    from .faults import Faults
 
     sc = load(scenario_path(args.scenario))
+    try:
+        faults = Faults(args.drop, args.duplicate, args.reorder, args.delay, args.delay_ms,
+                        seed=args.seed)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    svc = None
+    if args.spawn is not None:
+        import tempfile
+
+        from .service_proc import ServiceProcess
+
+        state_dir = tempfile.mkdtemp(prefix="wncs-state-")
+        svc = ServiceProcess(args.spawn, ["--state-dir", state_dir, "--state-every",
+                                          str(args.state_every)])
+        try:
+            svc.start()
+        except RuntimeError as e:
+            print(f"error: cannot start the service: {e}", file=sys.stderr)
+            return 1
+        args.url = svc.url
+    elif args.restart_at is not None:
+        print("error: --restart-at needs --spawn PORT (the harness restarts its own service)",
+              file=sys.stderr)
+        return 2
+    try:
+        return _run(args, sc, faults, svc)
+    finally:
+        if svc is not None:
+            svc.stop()
+
+
+def _run(args, sc, faults, svc) -> int:
+    from .harness import Harness, summary
+
     tr = _transport(args, sc)
     h = Harness(sc, tr, n_plants=args.plants, seed=args.seed, slot_ms=args.slot_ms,
-                pacing=args.pacing)
+                pacing=args.pacing, faults=faults)
+    h.service, h.restart_at = svc, args.restart_at
     spec = {"scenario": args.scenario, "policy": args.policy, "seed": args.seed,
             "slot_ms": args.slot_ms}
     if args.model:
@@ -159,7 +195,8 @@ def cmd_run(args) -> int:
     tr.close()
     rep = summary(runs, args.slots)
     rep.update({"transport": args.transport, "policy": args.policy, "scenario": sc.name,
-                "seed": args.seed, "slot_ms": args.slot_ms})
+                "seed": args.seed, "slot_ms": args.slot_ms, "faults": faults.counts,
+                "events": h.events})
     if args.plot:
         from .plots import plot_run
 
@@ -176,9 +213,16 @@ def cmd_run(args) -> int:
                   f"p99 {lat['p99']:.3f}  max {lat['max']:.3f}")
         print(f"  deadline misses {rep['deadline_misses']}, missed slots {rep['missed_slots']}, "
               f"fallback replies {rep['fallbacks']}")
+        if faults.active:
+            print("  faults injected: " + ", ".join(f"{k} {v}" for k, v in
+                                                    faults.counts.items()))
+        for e in h.events:
+            print(f"  {e}")
         for e in rep["errors"][:10]:
             print(f"  {e}")
-    return 1 if rep["missed_slots"] else 0
+    # a deliberate restart costs a slot or two; anything else unanswered is a failure
+    allowed = 5 if args.restart_at is not None else 0
+    return 1 if rep["missed_slots"] > allowed else 0
 
 
 def cmd_load(args) -> int:
@@ -245,6 +289,17 @@ def main(argv=None) -> int:
                     help="run slots back to back instead of at --slot-ms")
     rn.add_argument("--plot", default=None, help="write a PNG of state norm, cost, latency")
     rn.add_argument("--json", action="store_true")
+    rn.add_argument("--drop", type=float, default=0.0, help="drop this fraction of packets")
+    rn.add_argument("--duplicate", type=float, default=0.0, help="send this fraction twice")
+    rn.add_argument("--reorder", type=float, default=0.0, help="shuffle this fraction of slots")
+    rn.add_argument("--delay", type=float, default=0.0, help="delay this fraction of steps")
+    rn.add_argument("--delay-ms", type=float, default=20.0)
+    rn.add_argument("--spawn", type=int, default=None, metavar="PORT",
+                    help="start the service on this loopback port (and stop it after)")
+    rn.add_argument("--state-every", type=int, default=10,
+                    help="with --spawn: the service persists state every S slots")
+    rn.add_argument("--restart-at", type=int, default=None, metavar="SLOT",
+                    help="with --spawn: kill -9 the service before this slot and restart it")
     rn.set_defaults(fn=cmd_run)
     ld = sub.add_parser("load", help="ramp plants until deadline misses pass 0.1 %%")
     ld.add_argument("--transport", choices=["http", "zenoh"], default="http")

@@ -83,8 +83,10 @@ class Harness:
         self.pacing = pacing
         self.faults = faults
         self.radio = PlantRadio(scenario, n_plants)
-        self.ids = ["default" if n_plants == 1 and transport.default_plant else f"plant{i}"
-                    for i in range(n_plants)]
+        self.service = None  # a sim.service_proc.ServiceProcess, for restarts
+        self.restart_at: int | None = None
+        self.events: list[str] = []
+        self.ids = [f"plant{i}" for i in range(n_plants)]
 
     def run(self, slots: int, on_slot=None) -> list[PlantRun]:
         sc = self.sc
@@ -95,6 +97,8 @@ class Harness:
         t_start = time.perf_counter()
         deadline_s = self.slot_ms / 1e3
         for s in range(slots):
+            if self.restart_at is not None and s == self.restart_at and self.service:
+                self._restart(s)
             if self.pacing:
                 wait = t_start + s * deadline_s - time.perf_counter()
                 if wait > 0:
@@ -106,10 +110,19 @@ class Harness:
             for i, pid in enumerate(self.ids):
                 body = {"slot": s, "csi": csi[i].tolist(), "measurements": meas[i],
                         "acks": acks[i]}
+                dup, delay = False, 0.0
+                if self.faults is not None and self.faults.active:
+                    body, dup, delay = self.faults.apply(body)
                 t0 = time.perf_counter()
                 try:
+                    if delay:
+                        time.sleep(delay)
                     reply = self.transport.step(pid, body, deadline_s)
                     dt = time.perf_counter() - t0
+                    if dup:
+                        again = self.transport.step(pid, body, deadline_s)
+                        if again != reply:
+                            runs[i].errors.append((s, "a repeated request got another reply"))
                     runs[i].latency_ms.append(dt * 1e3)
                     D[i], u[i], j_est[i] = parse_reply(reply, s, sc)
                     if reply.get("fallback"):
@@ -138,6 +151,22 @@ class Harness:
             if on_slot is not None:
                 on_slot(s, runs)
         return runs
+
+
+    def _restart(self, s: int) -> None:
+        """Kill the service (SIGKILL) before slot s and start it again from its state dir."""
+        t0 = time.perf_counter()
+        self.service.restart(kill=True)
+        took = time.perf_counter() - t0
+        restored = []
+        for pid in self.ids:
+            try:
+                st = self.transport.state(pid)
+                restored.append(f"{pid} at slot {st.get('slot')}")
+            except Exception as e:  # the plant may be gone when nothing was persisted
+                restored.append(f"{pid} not restored ({e})")
+        self.events.append(f"slot {s}: service killed and restarted in {took:.1f} s; "
+                           f"restored {', '.join(restored)}")
 
 
 def summary(runs: list[PlantRun], slots: int) -> dict:

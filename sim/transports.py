@@ -21,8 +21,6 @@ class TransportError(RuntimeError):
 class HttpTransport:
     """Plain ``http.client`` keep-alive connection: far leaner than a full client library."""
 
-    default_plant = True
-
     def __init__(self, url: str = "http://127.0.0.1:8000", timeout_s: float = 2.0,
                  token: str | None = None):
         u = urlparse(url)
@@ -69,6 +67,9 @@ class HttpTransport:
     def step(self, plant_id: str, body: dict, deadline_s: float):
         return self.request("POST", f"/v1/plants/{plant_id}/step", body)
 
+    def state(self, plant_id: str) -> dict:
+        return self.request("GET", f"/v1/plants/{plant_id}/state")
+
     def close(self):
         c = getattr(self._local, "conn", None)
         if c is not None:
@@ -77,8 +78,6 @@ class HttpTransport:
 
 class InprocTransport:
     """Calls the service's controller core directly (no network), for reference runs."""
-
-    default_plant = True
 
     def __init__(self, plants=None):
         from service.inproc import InprocService
@@ -90,6 +89,9 @@ class InprocTransport:
 
     def step(self, plant_id: str, body: dict, deadline_s: float):
         return self.svc.step(plant_id, body)
+
+    def state(self, plant_id: str) -> dict:
+        return self.svc.state(plant_id)
 
     def close(self):
         pass
@@ -107,8 +109,6 @@ class ZenohTransport:
     nothing. Plants are created over HTTP (``create_url``) or the queryable-less
     default of the service.
     """
-
-    default_plant = True
 
     def __init__(self, connect: str = "tcp/127.0.0.1:7447", create_url: str | None = None,
                  lockstep_timeout_s: float | None = None):

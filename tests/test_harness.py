@@ -1,0 +1,183 @@
+"""The simulator harness: same trajectory through every transport, faults, failures."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import threading
+from http.server import BaseHTTPRequestHandler, HTTPServer
+
+import numpy as np
+import pytest
+
+from sim.calibrate import load_loss_rates
+from sim.env import BatchedEnv, run_policy
+from sim.faults import Faults
+from sim.harness import Harness, ReplyError, parse_reply, summary
+from sim.paths import default_scenario_path
+from sim.service_proc import ServiceProcess
+from sim.transports import HttpTransport, InprocTransport
+from wncs.policies import make_policy
+from wncs.scenario import load
+
+POLICY = "sa_aoi+sa_lqr"
+SLOTS = 200
+
+
+@pytest.fixture(scope="module")
+def sc():
+    return load(default_scenario_path())
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _harness_run(sc, transport, slots=SLOTS, faults=None, plants=1):
+    h = Harness(sc, transport, n_plants=plants, seed=0, pacing=False, faults=faults)
+    for pid in h.ids:
+        transport.create(pid, {"scenario": sc.name, "policy": POLICY, "seed": 0})
+    runs = h.run(slots)
+    transport.close()
+    return runs
+
+
+@pytest.fixture(scope="module")
+def reference(sc):
+    """The same policy and seed in the batched environment (no service at all)."""
+    env = BatchedEnv(sc, 1, horizon=SLOTS)
+    out = run_policy(env, make_policy(POLICY, sc, load_loss_rates(sc)), 0, [0])
+    return out
+
+
+@pytest.fixture(scope="module")
+def inproc_runs(sc):
+    return _harness_run(sc, InprocTransport())
+
+
+def test_inproc_equals_batched_environment(reference, inproc_runs):
+    r = inproc_runs[0]
+    np.testing.assert_allclose(r.true_cost, reference["true_cost"][0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(r.est_cost, reference["cost"][0], rtol=1e-12, atol=1e-12)
+    assert r.missed == 0
+
+
+@pytest.fixture(scope="module")
+def service():
+    with ServiceProcess(_free_port()) as svc:
+        yield svc
+
+
+def test_http_equals_inproc(sc, service, inproc_runs):
+    runs = _harness_run(sc, HttpTransport(service.url))
+    assert runs[0].missed == 0
+    assert runs[0].true_cost == inproc_runs[0].true_cost
+    assert runs[0].est_cost == inproc_runs[0].est_cost
+
+
+def test_plants_have_their_own_radios(sc, service):
+    runs = _harness_run(sc, HttpTransport(service.url), slots=30, plants=2)
+    assert runs[0].true_cost != runs[1].true_cost
+
+
+def test_faults_are_reproducible_and_counted(sc):
+    a = Faults(drop=0.2, duplicate=0.1, seed=3)
+    b = Faults(drop=0.2, duplicate=0.1, seed=3)
+    ra = _harness_run(sc, InprocTransport(), slots=80, faults=a)
+    rb = _harness_run(sc, InprocTransport(), slots=80, faults=b)
+    assert ra[0].true_cost == rb[0].true_cost
+    assert a.counts == b.counts and a.counts["dropped"] > 0 and a.counts["duplicated"] > 0
+    # a repeated request is answered identically: no error recorded
+    assert not ra[0].errors
+
+
+def test_faults_refuse_bad_probability():
+    with pytest.raises(ValueError, match="drop"):
+        Faults(drop=1.5)
+
+
+def test_parse_reply_refuses_garbage(sc):
+    good = {"slot": 3, "sensor_channels": [0, None, None, None, None],
+            "actuator_channels": [None, 1, None, None, None],
+            "commands": [{"actuator": 1, "u": 0.5}],
+            "estimate": {"state_cost": 1.0, "estimation_cost": 2.0}}
+    D, u, j = parse_reply(good, 3, sc)
+    assert D[0, 0] and D[sc.M + 1, 1] and u[1] == 0.5 and j == 3.0
+    with pytest.raises(ReplyError, match="slot"):
+        parse_reply(good, 4, sc)
+    bad = {**good, "actuator_channels": [0, None, None, None, None]}
+    with pytest.raises(ReplyError, match="one channel"):
+        parse_reply(bad, 3, sc)
+    with pytest.raises(ReplyError, match="no channel"):
+        parse_reply({**good, "commands": [{"actuator": 0, "u": 1.0}]}, 3, sc)
+    with pytest.raises(ReplyError, match="malformed"):
+        parse_reply({"slot": 3}, 3, sc)
+
+
+class _Garbage(BaseHTTPRequestHandler):
+    def do_PUT(self):  # noqa: N802 - the http.server API
+        self._send(b'{"plant": "x"}')
+
+    def do_POST(self):  # noqa: N802
+        self._send(b"this is not json")
+
+    def _send(self, body):
+        self.rfile.read(int(self.headers.get("Content-Length", 0)))
+        self.send_response(200)
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, *a):
+        pass
+
+
+def _cli(*args, timeout=60):
+    return subprocess.run([sys.executable, "-m", "sim", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_garbage_service_reports_every_slot_and_exits_nonzero(sc):
+    srv = HTTPServer(("127.0.0.1", 0), _Garbage)
+    t = threading.Thread(target=srv.serve_forever, daemon=True)
+    t.start()
+    try:
+        p = _cli("run", "--transport", "http", "--url", f"http://127.0.0.1:{srv.server_port}",
+                 "--policy", POLICY, "--slots", "5", "--no-pacing", "--json")
+    finally:
+        srv.shutdown()
+    assert p.returncode == 1
+    rep = json.loads(p.stdout)
+    assert rep["missed_slots"] == 5 and len(rep["errors"]) == 5
+    assert "Traceback" not in p.stderr
+
+
+def test_service_down_exits_nonzero_without_traceback():
+    p = _cli("run", "--transport", "http", "--url", f"http://127.0.0.1:{_free_port()}",
+             "--policy", POLICY, "--slots", "5", "--no-pacing")
+    assert p.returncode == 1
+    assert "cannot create the plants" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
+def test_summary_percentiles(sc, inproc_runs):
+    rep = summary(inproc_runs, SLOTS)
+    lat = rep["latency_ms"]
+    assert lat["p50"] <= lat["p95"] <= lat["p99"] <= lat["max"]
+    assert rep["missed_slots"] == 0 and rep["J_true"] > 0
+
+
+def test_restart_mid_run_restores_state():
+    p = _cli("run", "--spawn", str(_free_port()), "--policy", POLICY, "--slots", "60",
+             "--no-pacing", "--state-every", "10", "--restart-at", "35", "--json", timeout=120)
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(p.stdout)
+    assert len(rep["events"]) == 1
+    # state was written every 10 slots: the restart lands on slot 29 or later
+    restored = int(rep["events"][0].split("restored plant0 at slot ")[1].split()[0])
+    assert 29 <= restored <= 34
+    assert rep["missed_slots"] <= 1 and rep["fallbacks"] == 0
