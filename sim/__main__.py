@@ -185,8 +185,10 @@ def _run(args, sc, faults, svc) -> int:
         spec["model"] = args.model
     try:
         for pid in h.ids:
-            tr.create(pid, {**spec, "_M": sc.M, "_N": sc.N} if args.transport == "zenoh"
-                      else spec)
+            if args.transport == "zenoh":
+                tr.create(pid, spec, sc.M, sc.N)
+            else:
+                tr.create(pid, spec)
     except Exception as e:  # the service is down or refused the plant
         print(f"error: cannot create the plants: {e}", file=sys.stderr)
         tr.close()

@@ -110,19 +110,16 @@ class Harness:
             for i, pid in enumerate(self.ids):
                 body = {"slot": s, "csi": csi[i].tolist(), "measurements": meas[i],
                         "acks": acks[i]}
-                dup, delay = False, 0.0
+                dup, late, delay = False, False, 0.0
                 if self.faults is not None and self.faults.active:
-                    body, dup, delay = self.faults.apply(body)
+                    body, dup, late, delay = self.faults.apply(body)
                 t0 = time.perf_counter()
                 try:
                     if delay:
                         time.sleep(delay)
-                    reply = self.transport.step(pid, body, deadline_s)
+                    reply = self.transport.step(pid, body, deadline_s, duplicate=dup,
+                                                late=late)
                     dt = time.perf_counter() - t0
-                    if dup:
-                        again = self.transport.step(pid, body, deadline_s)
-                        if again != reply:
-                            runs[i].errors.append((s, "a repeated request got another reply"))
                     runs[i].latency_ms.append(dt * 1e3)
                     D[i], u[i], j_est[i] = parse_reply(reply, s, sc)
                     if reply.get("fallback"):

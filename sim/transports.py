@@ -18,6 +18,12 @@ class TransportError(RuntimeError):
     """The service did not answer, or answered with an error status."""
 
 
+def _same_again(first: dict, again: dict) -> None:
+    """A repeated request must get the identical reply (SPEC §5 slot semantics)."""
+    if again != first:
+        raise TransportError("a repeated request got another reply")
+
+
 class HttpTransport:
     """Plain ``http.client`` keep-alive connection: far leaner than a full client library."""
 
@@ -64,8 +70,11 @@ class HttpTransport:
     def create(self, plant_id: str, spec: dict):
         return self.request("PUT", f"/v1/plants/{plant_id}", spec)
 
-    def step(self, plant_id: str, body: dict, deadline_s: float):
-        return self.request("POST", f"/v1/plants/{plant_id}/step", body)
+    def step(self, plant_id: str, body: dict, deadline_s: float, duplicate=False, late=False):
+        reply = self.request("POST", f"/v1/plants/{plant_id}/step", body)
+        if duplicate:
+            _same_again(reply, self.request("POST", f"/v1/plants/{plant_id}/step", body))
+        return reply
 
     def state(self, plant_id: str) -> dict:
         return self.request("GET", f"/v1/plants/{plant_id}/state")
@@ -87,8 +96,11 @@ class InprocTransport:
     def create(self, plant_id: str, spec: dict):
         return self.svc.create(plant_id, spec)
 
-    def step(self, plant_id: str, body: dict, deadline_s: float):
-        return self.svc.step(plant_id, body)
+    def step(self, plant_id: str, body: dict, deadline_s: float, duplicate=False, late=False):
+        reply = self.svc.step(plant_id, body)
+        if duplicate:
+            _same_again(reply, self.svc.step(plant_id, body))
+        return reply
 
     def state(self, plant_id: str) -> dict:
         return self.svc.state(plant_id)
@@ -125,10 +137,16 @@ class ZenohTransport:
         self.lockstep_timeout_s = lockstep_timeout_s
         self._plants = {}
 
-    def create(self, plant_id: str, spec: dict):
+    def create(self, plant_id: str, spec: dict, M: int, N: int):
+        """Create the plant over HTTP (when ``create_url`` is set) and open its device keys."""
         out = self.http.create(plant_id, spec) if self.http else None
-        self._open(plant_id, spec.get("_N"), spec.get("_M"))
+        self._open(plant_id, N, M)
         return out
+
+    def state(self, plant_id: str) -> dict:
+        if self.http is None:
+            raise TransportError("plant state needs the service's HTTP address")
+        return self.http.state(plant_id)
 
     def _open(self, plant_id, N, M):
         z = self.session
@@ -164,15 +182,23 @@ class ZenohTransport:
         self._plants[plant_id] = st
         time.sleep(0.2)  # let the declarations reach the router
 
-    def step(self, plant_id: str, body: dict, deadline_s: float):
+    def step(self, plant_id: str, body: dict, deadline_s: float, duplicate=False, late=False):
         st = self._plants[plant_id]
         s = body["slot"]
+        times = 2 if duplicate else 1
+        csi = json.dumps({"slot": s, "csi": body["csi"]})
+        if late:  # the slot's packets come after the CSI that closed their slot
+            st["pub"]["csi"].put(csi)
         for m in body["measurements"]:
-            st["pub"]["sensor"][m["sensor"]].put(json.dumps(
-                {"slot": s - 1, "value": m["value"]}))
+            msg = json.dumps({"slot": s - 1, "value": m["value"]})
+            for _ in range(times):
+                st["pub"]["sensor"][m["sensor"]].put(msg)
         for n in body["acks"]:
-            st["pub"]["ack"][n].put(json.dumps({"slot": s - 1}))
-        st["pub"]["csi"].put(json.dumps({"slot": s, "csi": body["csi"]}))
+            for _ in range(times):
+                st["pub"]["ack"][n].put(json.dumps({"slot": s - 1}))
+        if not late:
+            for _ in range(times):
+                st["pub"]["csi"].put(csi)
         wait = self.lockstep_timeout_s or deadline_s
         end = time.perf_counter() + wait
         with st["cond"]:

@@ -18,7 +18,7 @@ from sim.faults import Faults
 from sim.harness import Harness, ReplyError, parse_reply, summary
 from sim.paths import default_scenario_path
 from sim.service_proc import ServiceProcess
-from sim.transports import HttpTransport, InprocTransport
+from sim.transports import HttpTransport, InprocTransport, ZenohTransport
 from wncs.policies import make_policy
 from wncs.scenario import load
 
@@ -77,6 +77,48 @@ def test_http_equals_inproc(sc, service, inproc_runs):
     assert runs[0].missed == 0
     assert runs[0].true_cost == inproc_runs[0].true_cost
     assert runs[0].est_cost == inproc_runs[0].est_cost
+
+
+@pytest.fixture(scope="module")
+def zenoh_service():
+    zport = _free_port()
+    with ServiceProcess(_free_port(), ["--zenoh", "--listen", f"tcp/127.0.0.1:{zport}"]) as svc:
+        yield svc, f"tcp/127.0.0.1:{zport}"
+
+
+def _zenoh_run(sc, svc, endpoint, slots=SLOTS, faults=None):
+    tr = ZenohTransport(endpoint, create_url=svc.url, lockstep_timeout_s=2.0)
+    h = Harness(sc, tr, n_plants=1, seed=0, pacing=False, faults=faults)
+    tr.create("plant0", {"scenario": sc.name, "policy": POLICY, "seed": 0}, sc.M, sc.N)
+    runs = h.run(slots)
+    tr.close()
+    return runs
+
+
+def test_zenoh_equals_inproc(sc, zenoh_service, inproc_runs):
+    runs = _zenoh_run(sc, *zenoh_service)
+    assert runs[0].missed == 0, runs[0].errors[:3]
+    assert runs[0].true_cost == inproc_runs[0].true_cost
+    assert runs[0].est_cost == inproc_runs[0].est_cost
+
+
+def test_zenoh_duplicates_and_late_messages_never_hang(sc, zenoh_service):
+    faults = Faults(duplicate=0.3, reorder=0.3, seed=1)
+    runs = _zenoh_run(sc, *zenoh_service, slots=60, faults=faults)
+    assert faults.counts["duplicated"] > 0 and faults.counts["reordered"] > 0
+    assert len(runs[0].true_cost) == 60 and runs[0].missed == 0
+    svc, _ = zenoh_service
+    metrics = HttpTransport(svc.url)
+    metrics.headers["Accept"] = "text/plain"
+    c = metrics._conn()
+    c.request("GET", "/metrics")
+    text = c.getresponse().read().decode()
+    dropped = {}
+    for line in text.splitlines():
+        if line.startswith('wncs_zenoh_dropped_total{') and 'plant="plant0"' in line:
+            reason = line.split('reason="')[1].split('"')[0]
+            dropped[reason] = float(line.rsplit(" ", 1)[1])
+    assert dropped.get("duplicate", 0) > 0 and dropped.get("late", 0) > 0, dropped
 
 
 def test_plants_have_their_own_radios(sc, service):
