@@ -13,7 +13,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m sim evaluate --scenario scenarios/L5-N5-M5.json --policy all --episodes 100 --seed 0
+	$(PY) -m sim demo --scenario L5-N5-M5 --slots 1000 --slot-ms 10 --seed 0
+	$(PY) -m sim evaluate --scenario L5-N5-M5 --policy all --episodes 100 --seed 0
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -249,6 +249,12 @@ def cmd_load(args) -> int:
     return 0
 
 
+def cmd_demo(args) -> int:
+    from .demo import main as demo
+
+    return demo(args.scenario, args.slots, args.slot_ms, args.seed)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sim", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -320,6 +326,12 @@ def main(argv=None) -> int:
     ld.add_argument("--budget-s", type=float, default=300.0, help="stop ramping after this")
     ld.add_argument("--json", action="store_true")
     ld.set_defaults(fn=cmd_load)
+    dm = sub.add_parser("demo", help="the service driven live over HTTP and zenoh")
+    dm.add_argument("--scenario", default="L5-N5-M5")
+    dm.add_argument("--slots", type=int, default=1000)
+    dm.add_argument("--slot-ms", type=float, default=10.0)
+    dm.add_argument("--seed", type=int, default=0)
+    dm.set_defaults(fn=cmd_demo)
     args = ap.parse_args(argv)
     if getattr(args, "episodes", 1) < 1:
         ap.error("--episodes must be >= 1")

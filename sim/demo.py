@@ -1,0 +1,69 @@
+"""``make demo``: the service on the shipped model, driven live over HTTP and zenoh.
+
+Starts ``python -m service`` with the zenoh front on free loopback ports, runs
+the harness for ``slots`` slots at ``slot_ms`` over HTTP and over zenoh with the
+default plant's policy (``gca``: the shipped actor, or its fallback when no
+model is shipped), then ``csi_greedy+lqr`` (the fallback) and ``sa_aoi+sa_lqr`` (the
+strong heuristic) on the same seed for comparison,
+prints J and the latency percentiles, and stops the service.
+"""
+
+from __future__ import annotations
+
+import socket
+
+from wncs.scenario import load
+
+from .harness import Harness, summary
+from .paths import MODELS, scenario_path
+from .service_proc import ServiceProcess
+from .transports import HttpTransport, ZenohTransport
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _drive(sc, transport, policy, slots, slot_ms, seed, zenoh=False):
+    h = Harness(sc, transport, n_plants=1, seed=seed, slot_ms=slot_ms, pacing=True)
+    spec = {"scenario": sc.name, "policy": policy, "seed": seed, "slot_ms": slot_ms}
+    if zenoh:
+        transport.create(h.ids[0], spec, sc.M, sc.N)
+    else:
+        transport.create(h.ids[0], spec)
+    runs = h.run(slots)
+    transport.close()
+    return summary(runs, slots)
+
+
+def main(scenario: str = "L5-N5-M5", slots: int = 1000, slot_ms: float = 10.0,
+         seed: int = 0) -> int:
+    sc = load(scenario_path(scenario))
+    model = MODELS / f"gca-{sc.name}.onnx"
+    zport = _free_port()
+    print(f"starting the service (HTTP and zenoh on loopback); model {model.name}: "
+          f"{'shipped' if model.exists() else 'not shipped, gca falls back to csi_greedy+lqr'}")
+    rows = []
+    with ServiceProcess(_free_port(), ["--zenoh", "--listen", f"tcp/127.0.0.1:{zport}"]) as svc:
+        for label, policy, tr, z in (
+            ("gca over HTTP", "gca", HttpTransport(svc.url), False),
+            ("gca over zenoh", "gca",
+             ZenohTransport(f"tcp/127.0.0.1:{zport}", create_url=svc.url), True),
+            ("csi_greedy+lqr over HTTP", "csi_greedy+lqr", HttpTransport(svc.url), False),
+            ("sa_aoi+sa_lqr over HTTP", "sa_aoi+sa_lqr", HttpTransport(svc.url), False),
+        ):
+            rep = _drive(sc, tr, policy, slots, slot_ms, seed, zenoh=z)
+            rows.append((label, rep))
+            print(f"  {label}: done ({rep['missed_slots']} missed slots)")
+    print(f"\n{sc.name}, {slots} slots at {slot_ms} ms, seed {seed} (J per slot on this one "
+          "run; the 100-episode evaluation is `python -m sim evaluate`)")
+    print(f"{'run':<28}{'J_true':>12}{'J_est':>12}{'p50 ms':>9}{'p95 ms':>9}{'p99 ms':>9}"
+          f"{'max ms':>9}{'misses':>8}{'fallback':>9}")
+    for label, r in rows:
+        lat = r["latency_ms"]
+        print(f"{label:<28}{r['J_true']:>12.2f}{r['J_est'] or float('nan'):>12.2f}"
+              f"{lat['p50']:>9.3f}{lat['p95']:>9.3f}{lat['p99']:>9.3f}{lat['max']:>9.3f}"
+              f"{r['deadline_misses']:>8}{r['fallbacks']:>9}")
+    return 0 if all(r["missed_slots"] == 0 for _, r in rows) else 1
