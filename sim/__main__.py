@@ -230,15 +230,12 @@ def _run(args, sc, faults, svc) -> int:
 def cmd_load(args) -> int:
     from .load import ramp
 
-    if args.transport != "http":
-        print("error: the zenoh load test is not implemented yet; use --transport http",
-              file=sys.stderr)
-        return 2
     path = str(scenario_path(args.scenario))
     load(path)  # refuse a bad scenario before any traffic
     res = ramp(args.url, path, args.policy, args.seed, args.slots, args.slot_ms, args.start,
                args.step, args.max_plants, args.workers, args.service_pid, args.token,
-               args.budget_s, log=(lambda *_: None) if args.json else print)
+               args.budget_s, log=(lambda *_: None) if args.json else print,
+               connect=args.connect if args.transport == "zenoh" else None)
     res.update({"transport": args.transport, "slot_ms": args.slot_ms, "policy": args.policy,
                 "scenario": args.scenario})
     if args.json:
@@ -313,6 +310,7 @@ def main(argv=None) -> int:
     ld.add_argument("--transport", choices=["http", "zenoh"], default="http")
     ld.add_argument("--url", default="http://127.0.0.1:8000")
     ld.add_argument("--token", default=None)
+    ld.add_argument("--connect", default="tcp/127.0.0.1:7447", help="zenoh endpoint")
     ld.add_argument("--scenario", default="L5-N5-M5")
     ld.add_argument("--policy", default="gca")
     ld.add_argument("--seed", type=int, default=0)

@@ -2,9 +2,10 @@
 
 Each plant has its own id, devices and radio. Plants are spread over worker
 processes; each worker drives its plants with asyncio over raw keep-alive
-HTTP/1.1 connections (one per plant) or over zenoh queries, paced at the slot
-period. A step counts as a deadline miss when its reply comes later than the
-slot budget or says ``deadline_met: false``. The capacity is the largest plant
+HTTP/1.1 connections (one per plant), or over zenoh with one publisher per
+device (a plant is created over HTTP first), paced at the slot period. A step
+counts as a deadline miss when its reply comes later than the slot budget or
+says ``deadline_met: false``. The capacity is the largest plant
 count whose misses stay at or below 0.1 % and whose p99 latency stays within
 the slot. Loopback only; every stage is bounded in slots and time.
 """
@@ -105,12 +106,75 @@ async def _http_plant(host, port, pid, sc, seed, episode, slots, slot_s, t0, out
     return lat, misses, errors
 
 
+def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0):
+    """Plants of one worker over zenoh: every device on its own key, paced at the slot."""
+    from wncs.matching import from_channels
+
+    from .env import EVAL, PlantRadio
+    from .transports import ZenohTransport
+
+    tr = ZenohTransport(connect, create_url=url)
+    n = len(plant_ids)
+    radio = PlantRadio(sc, n)
+    radio.reset(seed, [ep for ep, _ in plant_ids], EVAL)
+    for _, pid in plant_ids:
+        tr.create(pid, {"scenario": sc.name, "policy": policy, "seed": seed,
+                        "slot_ms": slot_ms}, sc.M, sc.N)
+    slot_s = slot_ms / 1e3
+    t0 = max(t0, time.perf_counter() + 0.1)
+    meas = [[] for _ in range(n)]
+    acks = [[] for _ in range(n)]
+    lat, misses, errors = [], 0, 0
+    for s in range(slots):
+        start = t0 + s * slot_s
+        wait = start - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        csi = radio.csi
+        sent = []
+        for i, (_, pid) in enumerate(plant_ids):
+            tr.send(pid, {"slot": s, "csi": csi[i].tolist(), "measurements": meas[i],
+                          "acks": acks[i]})
+            sent.append(time.perf_counter())
+        D = np.zeros((n, sc.D, sc.L), dtype=bool)
+        u = np.zeros((n, sc.N))
+        for i, (_, pid) in enumerate(plant_ids):
+            try:
+                rep = tr.receive(pid, s, max(0.0, start + slot_s - time.perf_counter()))
+            except Exception:
+                misses += 1
+                continue
+            lat.append((time.perf_counter() - sent[i]) * 1e3)
+            if not rep.get("deadline_met", True):
+                misses += 1
+            ch = [(-1 if c is None else c) for c in
+                  rep["sensor_channels"] + rep["actuator_channels"]]
+            D[i] = from_channels(np.array(ch), sc.L)
+            for c in rep["commands"]:
+                u[i, c["actuator"]] = c["u"]
+        delivered, _, y = radio.transmit(D)
+        acked = delivered[:, sc.M:]
+        u_rx = np.where(acked, u, 0.0)
+        for i in range(n):
+            meas[i] = [{"sensor": int(m), "value": float(y[i, m])}
+                       for m in np.flatnonzero(delivered[i, : sc.M])]
+            acks[i] = [int(a) for a in np.flatnonzero(acked[i])]
+        radio.advance(u_rx)
+    tr.close()
+    return lat, misses, errors
+
+
 def _worker(args):
-    (host, port, plant_ids, scenario_path, policy, seed, slots, slot_ms, t0, token) = args
+    (host, port, plant_ids, scenario_path, policy, seed, slots, slot_ms, t0, token,
+     connect) = args
     from wncs.scenario import load
 
     sc = load(scenario_path)
     c0 = _cpu_s()
+    if connect:
+        lat, misses, errors = _zenoh_worker(connect, f"http://{host}:{port}", plant_ids, sc,
+                                            policy, seed, slots, slot_ms, t0)
+        return lat, misses, errors, _cpu_s() - c0
 
     async def main():
         out = {"policy": policy}
@@ -131,7 +195,7 @@ def _worker(args):
 
 
 def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, workers,
-          service_pid=None, token=None, offset=0):
+          service_pid=None, token=None, offset=0, connect=None):
     """Run one load stage of ``n_plants`` plants for ``slots`` slots; returns its figures."""
     workers = max(1, min(workers, n_plants))
     groups = [[] for _ in range(workers)]
@@ -143,7 +207,7 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
     ctx = mp.get_context("fork")
     with ctx.Pool(workers) as pool:
         res = pool.map(_worker, [(host, port, g, scenario_path, policy, seed, slots, slot_ms,
-                                  t0, token) for g in groups])
+                                  t0, token, connect) for g in groups])
     wall = time.perf_counter() - w0
     lat = np.concatenate([np.asarray(r[0]) for r in res]) if res else np.array([])
     steps = n_plants * slots
@@ -163,7 +227,7 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
 
 def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_ms: float,
          start: int, step: int, max_plants: int, workers: int, service_pid=None, token=None,
-         budget_s: float = 300.0, log=print):
+         budget_s: float = 300.0, log=print, connect: str | None = None):
     """Stages of growing size until a stage fails; the capacity is the last one that held."""
     from urllib.parse import urlparse
 
@@ -173,7 +237,7 @@ def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_
     t_end = time.perf_counter() + budget_s
     while n <= max_plants and time.perf_counter() < t_end:
         st = stage(host, port, n, scenario_path, policy, seed, slots, slot_ms, workers,
-                   service_pid, token, offset)
+                   service_pid, token, offset, connect)
         offset += n
         ok = st["miss_rate"] <= MISS_LIMIT and (st["p99_ms"] or 1e9) <= slot_ms
         st["held"] = ok

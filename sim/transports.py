@@ -183,6 +183,11 @@ class ZenohTransport:
         time.sleep(0.2)  # let the declarations reach the router
 
     def step(self, plant_id: str, body: dict, deadline_s: float, duplicate=False, late=False):
+        self.send(plant_id, body, duplicate, late)
+        return self.receive(plant_id, body["slot"], self.lockstep_timeout_s or deadline_s)
+
+    def send(self, plant_id: str, body: dict, duplicate=False, late=False):
+        """Publish slot s−1's packets and slot s's CSI (every device on its own key)."""
         st = self._plants[plant_id]
         s = body["slot"]
         times = 2 if duplicate else 1
@@ -199,7 +204,10 @@ class ZenohTransport:
         if not late:
             for _ in range(times):
                 st["pub"]["csi"].put(csi)
-        wait = self.lockstep_timeout_s or deadline_s
+
+    def receive(self, plant_id: str, s: int, wait: float):
+        """The schedule of slot s with the commands the actuators got, within ``wait`` s."""
+        st = self._plants[plant_id]
         end = time.perf_counter() + wait
         with st["cond"]:
             while True:
