@@ -16,8 +16,10 @@ No I/O here except through the callbacks the caller passes.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
+import math
 import re
 import time
 from dataclasses import dataclass
@@ -26,12 +28,12 @@ from pathlib import Path
 import numpy as np
 
 from wncs import estimator
-from wncs.cost import aoi_next, cost_parts
-from wncs.matching import from_channels, split
+from wncs.cost import aoi_next
+from wncs.matching import from_channels
 from wncs.policies import Observation, PolicyError
 from wncs.scenario import Scenario, ScenarioError, from_dict, load
 
-from .errors import BadInput, PlantNotFound, SlotConflict
+from .errors import BadInputError, PlantNotFoundError, SlotConflictError
 from .metrics import Metrics
 from .runtime import (
     FALLBACK_POLICY,
@@ -50,9 +52,43 @@ _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}$")
 SNAPSHOT_VERSION = 1
 
 
-def _dumps(obj) -> bytes:
-    # json writes floats with repr, so they read back exactly
-    return json.dumps(obj, separators=(",", ":")).encode()
+def _num(x: float) -> str:
+    # repr reads back exactly (what json.dumps writes); non-finite as json.dumps does
+    return float.__repr__(x) if math.isfinite(x) else json.dumps(x)
+
+
+def _split(D, M: int):
+    """wncs.matching.split with fewer numpy round trips (it is on the slot path)."""
+    chans = [c if h else None
+             for c, h in zip(D.argmax(axis=1).tolist(), D.any(axis=1).tolist(), strict=True)]
+    return chans[:M], chans[M:]
+
+
+@functools.lru_cache(maxsize=64)
+def _quoted(name: str) -> str:
+    return json.dumps(name)
+
+
+def _chans(ch) -> str:
+    return ",".join("null" if c is None else str(c) for c in ch)
+
+
+def _reply_json(slot, sensor_ch, actuator_ch, u, policy, fallback, state_cost, est_cost,
+                timing, met, missed) -> bytes:
+    """The reply of SPEC §5 as compact JSON, written by hand: json.dumps costs more
+    than the estimator here. Equal to ``json.dumps(reply, separators=(",", ":"))``."""
+    ul = u.tolist()
+    cmds = ",".join(f'{{"actuator":{n},"u":{_num(ul[n])}}}'
+                    for n, c in enumerate(actuator_ch) if c is not None)
+    return (
+        f'{{"slot":{slot},"sensor_channels":[{_chans(sensor_ch)}],'
+        f'"actuator_channels":[{_chans(actuator_ch)}],"commands":[{cmds}],'
+        f'"policy":{_quoted(policy)},"fallback":{"true" if fallback else "false"},'
+        f'"estimate":{{"state_cost":{_num(state_cost)},"estimation_cost":{_num(est_cost)}}},'
+        f'"timing_us":{{"estimator":{timing[0]},"policy":{timing[1]},"matching":{timing[2]},'
+        f'"total":{timing[3]}}},"deadline_met":{"true" if met else "false"},'
+        f'"missed_slots":{missed}}}'
+    ).encode()
 
 
 @dataclass
@@ -99,16 +135,16 @@ class PlantController:
         P0 = np.zeros((sc.K, sc.K))
         if config.x0 is not None:
             if len(config.x0) != sc.K:
-                raise BadInput("x0", f"x0 has {len(config.x0)} entries, expected K = {sc.K}")
+                raise BadInputError("x0", f"x0 has {len(config.x0)} entries, expected K = {sc.K}")
             x0 = np.asarray(config.x0, dtype=np.float64)
         if config.P0 is not None:
             if len(config.P0) != sc.K or any(len(r) != sc.K for r in config.P0):
-                raise BadInput("P0", f"P0 must be K×K = {sc.K}×{sc.K}")
+                raise BadInputError("P0", f"P0 must be K×K = {sc.K}×{sc.K}")
             P0 = np.asarray(config.P0, dtype=np.float64)
             if not np.allclose(P0, P0.T, atol=1e-9):
-                raise BadInput("P0", "P0 must be symmetric")
+                raise BadInputError("P0", "P0 must be symmetric")
             if np.linalg.eigvalsh(P0).min() < -1e-9:
-                raise BadInput("P0", "P0 must be positive semi-definite")
+                raise BadInputError("P0", "P0 must be positive semi-definite")
         return x0, P0
 
     def reset(self):
@@ -146,25 +182,25 @@ class PlantController:
         sc = self.sc
         csi = req.csi
         if len(csi) != sc.D:
-            raise BadInput("csi", f"csi has {len(csi)} rows, expected M+N = {sc.D} "
+            raise BadInputError("csi", f"csi has {len(csi)} rows, expected M+N = {sc.D} "
                            f"(sensors first, then actuators)")
         for d, row in enumerate(csi):
             if len(row) != sc.L:
-                raise BadInput(("csi", d), f"csi row {d} has {len(row)} gains, expected "
+                raise BadInputError(("csi", d), f"csi row {d} has {len(row)} gains, expected "
                                f"L = {sc.L} (one per channel)")
         G = np.array(csi, dtype=np.float64)
         if not (G > 0).all():
             d, l = (int(i) for i in np.argwhere(~(G > 0))[0])
-            raise BadInput(("csi", d, l), f"gain {G[d, l]!r} must be > 0 (linear power gain)")
+            raise BadInputError(("csi", d, l), f"gain {G[d, l]!r} must be > 0 (linear power gain)")
         first = self.slot is None
         gap = not first and req.slot != self.slot + 1
         if first or gap:
             why = ("the first step after create/reset carries none (nothing was scheduled)"
                    if first else f"slot {req.slot - 1} was lost: nothing was scheduled in it")
             if req.measurements:
-                raise BadInput(("measurements", 0, "sensor"), f"unexpected measurement: {why}")
+                raise BadInputError(("measurements", 0, "sensor"), f"unexpected measurement: {why}")
             if req.acks:
-                raise BadInput(("acks", 0), f"unexpected ACK: {why}")
+                raise BadInputError(("acks", 0), f"unexpected ACK: {why}")
             return G, None, None, None
         sent = self.D_prev.any(axis=1)
         y = np.zeros(sc.M)
@@ -172,23 +208,23 @@ class PlantController:
         for i, meas in enumerate(req.measurements):
             m = meas.sensor
             if not 0 <= m < sc.M:
-                raise BadInput(("measurements", i, "sensor"),
+                raise BadInputError(("measurements", i, "sensor"),
                                f"sensor {m} out of range 0..{sc.M - 1}")
             if received[m]:
-                raise BadInput(("measurements", i, "sensor"), f"duplicate sensor {m}")
+                raise BadInputError(("measurements", i, "sensor"), f"duplicate sensor {m}")
             if not sent[m]:
-                raise BadInput(("measurements", i, "sensor"),
+                raise BadInputError(("measurements", i, "sensor"),
                                f"sensor {m} was not scheduled in slot {self.slot}")
             received[m] = True
             y[m] = meas.value
         acked = np.zeros(sc.N, dtype=bool)
         for i, n in enumerate(req.acks):
             if not 0 <= n < sc.N:
-                raise BadInput(("acks", i), f"actuator {n} out of range 0..{sc.N - 1}")
+                raise BadInputError(("acks", i), f"actuator {n} out of range 0..{sc.N - 1}")
             if acked[n]:
-                raise BadInput(("acks", i), f"duplicate actuator {n}")
+                raise BadInputError(("acks", i), f"duplicate actuator {n}")
             if not sent[sc.M + n]:
-                raise BadInput(("acks", i),
+                raise BadInputError(("acks", i),
                                f"actuator {n} was not scheduled in slot {self.slot}")
             acked[n] = True
         return G, y, received, acked
@@ -199,9 +235,9 @@ class PlantController:
 
         Raises
         ------
-        SlotConflict
+        SlotConflictError
             The slot was answered with another body, or is older than the last.
-        BadInput
+        BadInputError
             The request does not fit the plant; no state was changed.
         """
         t_recv = time.perf_counter_ns() if t_recv is None else t_recv
@@ -212,13 +248,14 @@ class PlantController:
                     self.metrics.replays.labels(self.id).inc()
                     return self.last_reply, False
                 self.metrics.conflicts.labels(self.id).inc()
-                raise SlotConflict(f"slot {s} was already answered with another body")
+                raise SlotConflictError(f"slot {s} was already answered with another body")
             if s < self.slot:
                 self.metrics.conflicts.labels(self.id).inc()
-                raise SlotConflict(f"slot {s} is older than the last answered slot {self.slot}")
+                raise SlotConflictError(
+                    f"slot {s} is older than the last answered slot {self.slot}")
         try:
             G, y, received, acked = self._check(req)
-        except BadInput:
+        except BadInputError:
             self.metrics.rejected.labels(self.id).inc()
             raise
         sc = self.sc
@@ -227,6 +264,10 @@ class PlantController:
         # ---- close slot s−1 (and the lost slots of a gap)
         t0 = time.perf_counter_ns()
         missed = 0
+        # nothing is committed until the decision exists: an unexpected error (→ 500)
+        # leaves the plant as it was, scheduler memory and policy stream included
+        x_hat, P, u_rx, aoi, t_new = self.x_hat, self.P, self.u_prev, self.aoi, self.t
+        saved = None
         if self.slot is not None:
             lost = s - self.slot  # ≥ 1 slots from the last decision to this one
             if received is None:  # a gap: the outcome of slot `self.slot` never came
@@ -234,12 +275,17 @@ class PlantController:
                 acked = np.zeros(sc.N, dtype=bool)
                 y = np.zeros(sc.M)
             u_rx = np.where(acked, self.u_prev_tx, 0.0)[None]
-            x_hat, P = estimator.step(
-                self.x_hat, self.P, y[None], received[None], u_rx,
-                sc.A, sc.B, sc.C, sc.V, sc.W,
-            )
+            if received.any():
+                x_hat, P = estimator.step(
+                    self.x_hat, self.P, y[None], received[None], u_rx,
+                    sc.A, sc.B, sc.C, sc.V, sc.W,
+                )
+            else:  # no row: the update is the identity (wncs.estimator.update), skip it
+                x_hat, P = estimator.predict(self.x_hat, self.P, sc.A, sc.B, u_rx, sc.W)
             delivered = np.concatenate([received, acked])[None]
             decider = self.fallback if self.by_fallback else self.policy
+            if decider.scheduler.randomised:
+                saved = (decider, decider.scheduler.memory(0), self.rng.bit_generator.state)
             decider.observe(self.D_prev[None], delivered)
             aoi = aoi_next(self.aoi, delivered)
             if lost > 1:
@@ -249,45 +295,37 @@ class PlantController:
                     x_hat, P = estimator.predict(x_hat, P, sc.A, sc.B, zero, sc.W)
                 aoi = aoi + missed
                 u_rx = zero
-            self.x_hat, self.P, self.u_prev, self.aoi = x_hat, P, u_rx, aoi
-            self.t += lost
+            t_new = self.t + lost
         t1 = time.perf_counter_ns()
 
         # ---- decide slot s
-        obs = Observation(
-            t=np.array([self.t]), x_hat=self.x_hat, P=self.P, u_prev=self.u_prev,
-            csi=G[None], aoi=self.aoi,
-        )
-        dec = self._decide(obs)
-        state_cost, est_cost, _ = cost_parts(
-            self.x_hat, self.P, self.u_prev, sc.Q, sc.R
-        )
-        sensor_ch, actuator_ch = split(dec.D, sc.M)
-        commands = [
-            {"actuator": n, "u": float(dec.u[n])}
-            for n, c in enumerate(actuator_ch) if c is not None
-        ]
+        obs = Observation(t=np.array([t_new]), x_hat=x_hat, P=P, u_prev=u_rx, csi=G[None],
+                          aoi=aoi)
+        try:
+            dec = self._decide(obs)
+        except Exception:
+            if saved is not None:
+                saved[0].scheduler.restore(0, saved[1])
+                self.rng.bit_generator.state = saved[2]
+            raise
+        self.x_hat, self.P, self.u_prev, self.aoi, self.t = x_hat, P, u_rx, aoi, t_new
+        # x̂ᵀQx̂ and Tr(QP) of the slot's prior (wncs.cost.cost_parts, unbatched)
+        x0 = self.x_hat[0]
+        state_cost = float(x0 @ sc.Q @ x0)
+        est_cost = float(np.einsum("ij,ji->", sc.Q, self.P[0]))
+        sensor_ch, actuator_ch = _split(dec.D, sc.M)
         self.D_prev, self.u_prev_tx, self.by_fallback = dec.D, dec.u, dec.by_fallback
         self.slot = s
         est_ns = t1 - t0
         total_ns = time.perf_counter_ns() - t_recv
         met = total_ns <= self.slot_ms * 1e6
-        reply = {
-            "slot": s,
-            "sensor_channels": sensor_ch,
-            "actuator_channels": actuator_ch,
-            "commands": commands,
-            "policy": FALLBACK_POLICY if dec.by_fallback else self.config.policy,
-            "fallback": dec.by_fallback,
-            "estimate": {"state_cost": float(state_cost[0]), "estimation_cost": float(est_cost[0])},
-            "timing_us": {
-                "estimator": est_ns // 1000, "policy": dec.policy_ns // 1000,
-                "matching": dec.matching_ns // 1000, "total": total_ns // 1000,
-            },
-            "deadline_met": met,
-            "missed_slots": missed,
-        }
-        body = _dumps(reply)
+        body = _reply_json(
+            s, sensor_ch, actuator_ch, dec.u,
+            FALLBACK_POLICY if dec.by_fallback else self.config.policy, dec.by_fallback,
+            state_cost, est_cost,
+            (est_ns // 1000, dec.policy_ns // 1000, dec.matching_ns // 1000, total_ns // 1000),
+            met, missed,
+        )
         self.last_body, self.last_request, self.last_reply = raw, req, body
         m_steps.inc()
         h_est.observe(est_ns * 1e-9)
@@ -439,27 +477,32 @@ class Plants:
         try:
             return self.plants[plant_id]
         except KeyError:
-            raise PlantNotFound(plant_id) from None
+            raise PlantNotFoundError(plant_id) from None
 
     def scenario(self, ref) -> Scenario:
         if isinstance(ref, dict):
             try:
                 return from_dict(ref)
             except ScenarioError as e:
-                raise BadInput(("scenario", e.field), str(e)) from None
+                raise BadInputError(("scenario", e.field), str(e)) from None
+        if ref.endswith(".json"):
+            # a client's path to a shipped file ("scenarios/L5-N5-M5.json"): only its
+            # name is used, never the path
+            ref = ref.replace("\\", "/").rsplit("/", 1)[-1][: -len(".json")]
         if not _NAME.match(ref):
-            raise BadInput("scenario", f"'{ref}' is not a scenario name (letters, digits, -_.)")
+            raise BadInputError("scenario",
+                                f"'{ref}' is not a scenario name (letters, digits, -_.)")
         sc = self._scenarios.get(ref)
         if sc is None:
             path = self.scenarios_dir / f"{ref}.json"
             if not path.is_file():
                 known = sorted(p.stem for p in self.scenarios_dir.glob("*.json"))
-                raise BadInput("scenario", f"no shipped scenario '{ref}' (known: "
+                raise BadInputError("scenario", f"no shipped scenario '{ref}' (known: "
                                f"{', '.join(known)}); or pass the scenario object inline")
             try:
                 sc = load(path)
             except ScenarioError as e:
-                raise BadInput(("scenario", e.field), str(e)) from None
+                raise BadInputError(("scenario", e.field), str(e)) from None
             self._scenarios[ref] = sc
         return sc
 
@@ -468,12 +511,12 @@ class Plants:
         model = None
         policy = None
         if config.policy == "oracle":
-            raise BadInput("policy", "'oracle' is the no-contention floor, not a deployable "
+            raise BadInputError("policy", "'oracle' is the no-contention floor, not a deployable "
                            "policy")
         if config.policy == "gca":
             if config.model is not None:
                 if not _NAME.match(config.model):
-                    raise BadInput("model", "model must be a file name in the service's model "
+                    raise BadInputError("model", "model must be a file name in the service's model "
                                    "directory (no path)")
                 model_path = self.models_dir / config.model
             elif model_path is None:
@@ -483,12 +526,12 @@ class Plants:
                 policy = GCAPolicy(model.actor)
         else:
             if config.model is not None:
-                raise BadInput("model", f"policy '{config.policy}' takes no model")
+                raise BadInputError("model", f"policy '{config.policy}' takes no model")
             try:
                 policy = build_policy(config.policy, sc, read_loss_rates(self.loss_rates_path,
                                                                           sc))
             except PolicyError as e:
-                raise BadInput("policy", str(e)) from None
+                raise BadInputError("policy", str(e)) from None
         slot_ms = config.slot_ms or self.slot_ms or sc.slot_ms
         return PlantController(plant_id, config, sc, policy=policy, model=model,
                                slot_ms=slot_ms, metrics=self.metrics)

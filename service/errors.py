@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 
-class BadInput(ValueError):
+class BadInputError(ValueError):
     """A request that cannot be applied (→ 422); ``loc`` names the field at fault."""
 
     def __init__(self, loc: tuple | list | str, message: str):
@@ -15,11 +15,11 @@ class BadInput(ValueError):
         return [{"loc": ["body", *self.loc], "msg": self.message, "type": "value_error"}]
 
 
-class SlotConflict(RuntimeError):
+class SlotConflictError(RuntimeError):
     """A slot that was already answered with another body, or an older slot (→ 409)."""
 
 
-class PlantNotFound(KeyError):
+class PlantNotFoundError(KeyError):
     """No plant with that id (→ 404)."""
 
     def __str__(self) -> str:

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics
 
 _US = (25e-6, 50e-6, 100e-6, 200e-6, 400e-6, 800e-6, 1.6e-3, 3.2e-3, 6.4e-3, 12.8e-3, 0.05)
 
 
 class Metrics:
     def __init__(self):
+        disable_created_metrics()
         self.registry = r = CollectorRegistry()
         self.steps = Counter("wncs_steps_total", "Slots stepped", ["plant"], registry=r)
         self.replays = Counter(

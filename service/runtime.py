@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +35,7 @@ OPTIONAL_INPUTS = ("aoi",)
 OUTPUTS = ("a_com", "a_ctrl")
 
 
-class ModelUnavailable(RuntimeError):
+class ModelUnavailableError(RuntimeError):
     """The model cannot serve this scenario; ``reason`` is one of missing, corrupt,
     mismatched, failing."""
 
@@ -92,9 +93,10 @@ class OnnxActor:
         try:
             blob = self.path.read_bytes()
         except FileNotFoundError:
-            raise ModelUnavailable("missing", f"model file {self.path.name} not found") from None
+            raise ModelUnavailableError(
+                "missing", f"model file {self.path.name} not found") from None
         except OSError as e:
-            raise ModelUnavailable("missing", f"cannot read {self.path.name}: {e}") from None
+            raise ModelUnavailableError("missing", f"cannot read {self.path.name}: {e}") from None
         self.sha256 = hashlib.sha256(blob).hexdigest()
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = intra_op_threads
@@ -106,19 +108,21 @@ class OnnxActor:
                 blob, sess_options=opts, providers=["CPUExecutionProvider"]
             )
         except Exception as e:  # onnxruntime raises its own exception types
-            raise ModelUnavailable("corrupt", f"{self.path.name} is not a loadable ONNX model: "
-                                   f"{str(e).splitlines()[0][:200]}") from None
+            raise ModelUnavailableError(
+                "corrupt", f"{self.path.name} is not a loadable ONNX model: "
+                f"{str(e).splitlines()[0][:200]}") from None
         self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
         self._check(scenario)
         self.sc = scenario
         self.knowledge = self.metadata.get("knowledge", "success")
+        self._bind()
         # The first run allocates; do it now so the first slot does not pay for it.
         try:
             self.run(_probe(scenario))
         except Exception as e:
-            if isinstance(e, ModelUnavailable):
+            if isinstance(e, ModelUnavailableError):
                 raise
-            raise ModelUnavailable("failing", f"{self.path.name} fails on a probe input: "
+            raise ModelUnavailableError("failing", f"{self.path.name} fails on a probe input: "
                                    f"{str(e).splitlines()[0][:200]}") from None
 
     def _check(self, sc: Scenario):
@@ -127,11 +131,11 @@ class OnnxActor:
         missing = [n for n in REQUIRED_INPUTS if n not in ins]
         extra = [n for n in ins if n not in REQUIRED_INPUTS + OPTIONAL_INPUTS]
         if missing or extra:
-            raise ModelUnavailable(
+            raise ModelUnavailableError(
                 "mismatched", f"model inputs {sorted(ins)}: expected {list(REQUIRED_INPUTS)}"
                 f" (+ optional {list(OPTIONAL_INPUTS)})")
         if any(n not in outs for n in OUTPUTS):
-            raise ModelUnavailable(
+            raise ModelUnavailableError(
                 "mismatched", f"model outputs {sorted(outs)}: expected {list(OUTPUTS)}")
         want = {
             "x_hat": (sc.K,), "P": (sc.K, sc.K), "u_prev": (sc.N,), "csi": (sc.D, sc.L),
@@ -141,27 +145,64 @@ class OnnxActor:
             dims = list(arg.shape)[1:]  # leading batch axis B
             for got, exp in zip(dims, want[name], strict=False):
                 if isinstance(got, int) and got != exp:
-                    raise ModelUnavailable(
+                    raise ModelUnavailableError(
                         "mismatched", f"model {name} has shape {arg.shape}, scenario "
                         f"'{sc.name}' needs [B, {', '.join(map(str, want[name]))}]")
             if len(dims) != len(want[name]):
-                raise ModelUnavailable("mismatched", f"model {name} has rank {len(arg.shape)}")
+                raise ModelUnavailableError("mismatched", f"model {name} has rank {len(arg.shape)}")
         h = self.metadata.get("scenario_hash")
         if h is None:
-            raise ModelUnavailable("mismatched", "model metadata has no 'scenario_hash'")
+            raise ModelUnavailableError("mismatched", "model metadata has no 'scenario_hash'")
         if h != sc.content_hash():
-            raise ModelUnavailable(
+            raise ModelUnavailableError(
                 "mismatched", f"model was trained for scenario hash {h[:12]}…, plant scenario "
                 f"'{sc.name}' has {sc.content_hash()[:12]}…")
+        mapping = self.metadata.get("mapping", "gca")
+        if mapping != "gca":
+            raise ModelUnavailableError(
+                "mismatched", f"model mapping '{mapping}': policy gca runs MBGM actors "
+                "(mapping 'gca') only")
         kappa = self.metadata.get("knowledge", "success")
         if kappa not in KNOWLEDGE:
-            raise ModelUnavailable(
+            raise ModelUnavailableError(
                 "mismatched", f"model metadata knowledge '{kappa}' not one of {KNOWLEDGE}")
         self.has_aoi = "aoi" in ins
         self.input_names = list(ins)
 
+    def _bind(self):
+        """Preallocated float32 buffers bound once (IOBinding): the B = 1 slot path copies
+        into them instead of building feeds and output arrays every slot."""
+        sc = self.sc
+        self._in = {"x_hat": np.zeros((1, sc.K), np.float32),
+                    "P": np.zeros((1, sc.K, sc.K), np.float32),
+                    "u_prev": np.zeros((1, sc.N), np.float32),
+                    "csi": np.zeros((1, sc.D, sc.L), np.float32)}
+        if self.has_aoi:
+            self._in["aoi"] = np.zeros((1, sc.D), np.float32)
+        self._out = {"a_com": np.zeros((1, sc.D, sc.L), np.float32),
+                     "a_ctrl": np.zeros((1, sc.N), np.float32)}
+        io = self.session.io_binding()
+        for name, buf in self._in.items():
+            io.bind_cpu_input(name, buf)
+        for name, buf in self._out.items():
+            io.bind_output(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
+        self._io = io
+        self._lock = threading.Lock()  # one session may serve plants of several threads
+
     def run(self, obs: Observation):
         """a_com (B, M+N, L) and a_ctrl (B, N) in float64; raises on a failing graph."""
+        if obs.x_hat.shape[0] == 1:
+            with self._lock:
+                b = self._in
+                b["x_hat"][...] = obs.x_hat
+                b["P"][...] = obs.P
+                b["u_prev"][...] = obs.u_prev
+                b["csi"][...] = obs.csi
+                if self.has_aoi:
+                    b["aoi"][...] = obs.aoi
+                self.session.run_with_iobinding(self._io)
+                # float64 copies leave the lock: the buffers are the next slot's
+                return self._checked(self._out["a_com"], self._out["a_ctrl"], 1)
         feeds = {
             "x_hat": obs.x_hat.astype(np.float32),
             "P": obs.P.astype(np.float32),
@@ -171,12 +212,15 @@ class OnnxActor:
         if self.has_aoi:
             feeds["aoi"] = obs.aoi.astype(np.float32)
         a_com, a_ctrl = self.session.run(list(OUTPUTS), feeds)
-        sc, B = self.sc, obs.x_hat.shape[0]
+        return self._checked(a_com, a_ctrl, obs.x_hat.shape[0])
+
+    def _checked(self, a_com, a_ctrl, B):
+        sc = self.sc
         if a_com.shape != (B, sc.D, sc.L) or a_ctrl.shape != (B, sc.N):
-            raise ModelUnavailable("failing", f"model outputs have shapes {a_com.shape}, "
+            raise ModelUnavailableError("failing", f"model outputs have shapes {a_com.shape}, "
                                    f"{a_ctrl.shape}")
         if not (np.isfinite(a_com).all() and np.isfinite(a_ctrl).all()):
-            raise ModelUnavailable("failing", "model output is not finite")
+            raise ModelUnavailableError("failing", "model output is not finite")
         return a_com.astype(np.float64), a_ctrl.astype(np.float64)
 
 
@@ -272,7 +316,7 @@ class ModelStore:
                 st.metadata = st.actor.metadata
                 log.info("model %s loaded for scenario %s (knowledge %s)", path.name,
                          scenario.name, st.actor.knowledge)
-            except ModelUnavailable as e:
+            except ModelUnavailableError as e:
                 st.reason, st.message = e.reason, str(e)
                 log.warning("model unavailable (%s): %s; plants fall back to %s",
                             e.reason, e, FALLBACK_POLICY)

@@ -1,0 +1,86 @@
+"""``python -m service``: serve HTTP (uvicorn) and, when enabled, zenoh.
+
+Flags override the ``WNCS_*`` environment variables (see :mod:`service.config`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from .config import Settings, get_settings
+
+
+def parse_args(argv=None) -> dict:
+    p = argparse.ArgumentParser(prog="python -m service", description=__doc__.splitlines()[0])
+    p.add_argument("--host")
+    p.add_argument("--port", type=int)
+    p.add_argument("--scenario", help="scenario of the default plant (a shipped name)")
+    p.add_argument("--policy", help="policy of the default plant (gca or a benchmark name)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--model", type=Path, help="ONNX model of the default plant")
+    p.add_argument("--slot-ms", type=float, help="slot budget of every plant without its own")
+    p.add_argument("--state-dir", type=Path, help="persist controller state here")
+    p.add_argument("--state-every", type=int, help="write state every S slots")
+    p.add_argument("--token", help="bearer token for mutating endpoints")
+    p.add_argument("--zenoh", action="store_true", default=None, help="enable the zenoh front")
+    p.add_argument("--mode", choices=["peer", "client"], help="zenoh mode")
+    p.add_argument("--listen", action="append", help="zenoh listen endpoint (repeatable)")
+    p.add_argument("--connect", action="append", help="zenoh connect endpoint (repeatable)")
+    p.add_argument("--config", type=Path, help="zenoh JSON5 config file")
+    p.add_argument("--zenoh-listen", dest="listen", action="append", help="alias of --listen")
+    p.add_argument("--log-level")
+    a = p.parse_args(argv)
+    top = {k: v for k, v in {
+        "host": a.host, "port": a.port, "scenario": a.scenario, "policy": a.policy,
+        "seed": a.seed, "log_level": a.log_level,
+    }.items() if v is not None}
+    groups = {
+        "model": {"path": a.model},
+        "slot": {"slot_ms": a.slot_ms},
+        "state": {"dir": a.state_dir, "every": a.state_every},
+        "security": {"token": a.token},
+        "zenoh": {"enabled": True if (a.zenoh or a.listen or a.connect) else None,
+                  "mode": a.mode, "listen": a.listen, "connect": a.connect, "config": a.config},
+    }
+    for g, vals in groups.items():
+        vals = {k: v for k, v in vals.items() if v is not None}
+        if vals:
+            top[g] = vals
+    return top
+
+
+def settings_from(argv=None) -> Settings:
+    """Environment first, flags over it (nested groups merged field by field)."""
+    base = Settings()
+    over = parse_args(argv)
+    data = base.model_dump()
+    for k, v in over.items():
+        if isinstance(v, dict):
+            data[k] = {**data[k], **v}
+        else:
+            data[k] = v
+    if data["security"]["token"] is not None and not isinstance(data["security"]["token"], str):
+        data["security"]["token"] = base.security.token.get_secret_value()
+    return Settings.model_validate(data)
+
+
+def main(argv=None) -> int:
+    import uvicorn
+
+    from .app import create_app
+
+    settings = settings_from(argv)
+    logging.basicConfig(level=settings.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    app = create_app()
+    app.dependency_overrides[get_settings] = lambda: settings
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
+                access_log=False, lifespan="on")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,54 @@
+"""GET /v1/model, /healthz, /readyz, /metrics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Query, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from ..schemas import PLANT_ID, ModelInfo
+from .deps import ServicesDep
+
+router = APIRouter(tags=["operations"])
+
+
+@router.get("/v1/model", summary="The model a plant runs (default plant unless named)")
+async def model_info(svc: ServicesDep,
+                     plant: str = Query("default", pattern=PLANT_ID)) -> ModelInfo:
+    ctl = svc.plants.get(plant)
+    st = ctl.model
+    actor = None if st is None else st.actor
+    return ModelInfo(
+        plant=plant, policy=ctl.config.policy,
+        path=None if st is None or st.path is None else st.path.name,
+        loaded=actor is not None, fallback=ctl.policy is None,
+        reason=None if st is None else st.message,
+        knowledge=None if actor is None else actor.knowledge,
+        inputs=[] if actor is None else actor.input_names,
+        sha256=None if actor is None else actor.sha256,
+        metadata={} if st is None else st.metadata,
+    )
+
+
+@router.get("/healthz", summary="Liveness")
+async def healthz() -> dict:
+    return {"status": "ok"}
+
+
+@router.get("/readyz", summary="Readiness: plants built, model loaded or fallen back, zenoh up",
+            responses={503: {"description": "Not ready."}})
+async def readyz(svc: ServicesDep):
+    zenoh_ok = svc.zenoh is None or svc.zenoh.running
+    ready = svc.ready and zenoh_ok
+    body = {
+        "ready": ready,
+        "plants": len(svc.plants.plants),
+        "model": svc.info.get("model"),
+        "zenoh": None if svc.zenoh is None else zenoh_ok,
+    }
+    return JSONResponse(body, status_code=200 if ready else 503)
+
+
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+async def metrics(svc: ServicesDep) -> Response:
+    return Response(generate_latest(svc.metrics.registry), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,44 @@
+"""PUT /v1/plants/{plant_id}, POST …/reset, GET …/state."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Path
+
+from ..schemas import PLANT_ID, PlantConfig, PlantState, PlantSummary
+from .deps import ServicesDep, TokenDep
+
+router = APIRouter(prefix="/v1/plants", tags=["plants"])
+PlantId = Annotated[str, Path(pattern=PLANT_ID, description="Plant id (letters, digits, -_.)")]
+
+
+@router.put("/{plant_id}", summary="Create or replace a plant (replacing resets it)",
+            responses={401: {"description": "Missing or wrong bearer token."},
+                       422: {"description": "Bad scenario, policy or prior."}})
+async def put_plant(plant_id: PlantId, config: PlantConfig, svc: ServicesDep,
+                    _auth: TokenDep) -> PlantSummary:
+    ctl = svc.plants.put(plant_id, config)
+    if svc.store is not None:
+        svc.store.save(ctl)
+    return PlantSummary(**ctl.summary())
+
+
+@router.get("/{plant_id}", summary="A plant's configuration")
+async def get_plant(plant_id: PlantId, svc: ServicesDep) -> PlantSummary:
+    return PlantSummary(**svc.plants.get(plant_id).summary())
+
+
+@router.post("/{plant_id}/reset", summary="Reset a plant to its prior",
+             responses={401: {"description": "Missing or wrong bearer token."}})
+async def reset_plant(plant_id: PlantId, svc: ServicesDep, _auth: TokenDep) -> PlantState:
+    ctl = svc.plants.get(plant_id)
+    ctl.reset()
+    if svc.store is not None:
+        svc.store.save(ctl)
+    return PlantState(**ctl.state())
+
+
+@router.get("/{plant_id}/state", summary="Estimator, slot and scheduler state")
+async def plant_state(plant_id: PlantId, svc: ServicesDep) -> PlantState:
+    return PlantState(**svc.plants.get(plant_id).state())

@@ -1,0 +1,233 @@
+"""The FastAPI app: routers, error mapping, request size limit, and the lifespan that
+builds (and closes) the model sessions, the plants, the state store and the zenoh front.
+
+Nothing heavy happens at import time; :func:`create_app` only wires routes.
+"""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from . import __version__
+from .api import ops, plants, step
+from .api.deps import Services
+from .config import Settings, get_settings
+from .controller import Plants
+from .errors import BadInputError, PlantNotFoundError, SlotConflictError
+from .metrics import Metrics
+from .persistence import StateStore
+from .runtime import ModelStore
+from .schemas import PlantConfig, StepRequest
+
+log = logging.getLogger("service")
+
+
+def _settings_of(app: FastAPI) -> Settings:
+    return app.dependency_overrides.get(get_settings, get_settings)()
+
+
+def build_services(settings: Settings) -> Services:
+    """Models, plants (the default one included) and restored state; no network."""
+    metrics = Metrics()
+    models = ModelStore(
+        settings.model.intra_op_threads,
+        on_unavailable=lambda reason: metrics.fallback_events.labels(reason).inc(),
+    )
+    registry = Plants(
+        scenarios_dir=settings.scenarios_dir, models_dir=settings.models_dir,
+        model_default=settings.model.default, loss_rates_file=settings.model.loss_rates,
+        models=models, metrics=metrics, slot_ms=settings.slot.slot_ms,
+    )
+    default_cfg = PlantConfig(scenario=settings.scenario, policy=settings.policy,
+                              seed=settings.seed)
+    default = registry.put("default", default_cfg, model_path=settings.model.path)
+    svc = Services(settings=settings, metrics=metrics, models=models, plants=registry)
+    if settings.state.dir is not None:
+        svc.store = StateStore(settings.state.dir, settings.state.every, metrics)
+        _restore(svc, default)
+    st = default.model
+    svc.info["model"] = (
+        None if st is None else {"loaded": st.actor is not None, "reason": st.reason}
+    )
+    return svc
+
+
+def _restore(svc: Services, default) -> None:
+    for snap in svc.store.load_all():
+        plant_id = snap["plant"]
+        try:
+            cfg = PlantConfig.model_validate(snap["config"])
+            if plant_id == "default":
+                # the operator's settings choose the default plant; its state is kept
+                # only when it is the same plant
+                if (cfg.scenario, cfg.policy, cfg.seed) != (
+                    default.config.scenario, default.config.policy, default.config.seed
+                ):
+                    log.warning("state of plant 'default' is for another configuration; "
+                                "starting it fresh")
+                    continue
+                ctl = default
+            else:
+                ctl = svc.plants.put(plant_id, cfg)
+            if snap.get("scenario_hash") != ctl.sc.content_hash():
+                log.warning("state of plant %s was for another scenario; starting fresh",
+                            plant_id)
+                continue
+            ctl.restore(snap)
+            log.info("restored plant %s at slot %s", plant_id, ctl.slot)
+        except (BadInputError, KeyError, TypeError, ValueError) as e:
+            log.error("cannot restore plant %s: %s", plant_id, e)
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI):
+    settings = _settings_of(app)
+    svc = build_services(settings)
+    if settings.zenoh.enabled:
+        from .zenoh_front import ZenohFront
+
+        svc.zenoh = ZenohFront(settings.zenoh, svc)
+        await svc.zenoh.start()
+    svc.ready = True
+    app.state.svc = svc
+    log.info("serving %d plant(s); default: %s with %s", len(svc.plants.plants),
+             svc.plants.get("default").sc.name, svc.plants.get("default").answering)
+    try:
+        yield
+    finally:
+        svc.ready = False
+        if svc.zenoh is not None:
+            await svc.zenoh.stop()
+        if svc.store is not None:
+            svc.store.save_all_now(svc.plants.plants.values())
+        svc.models.close()
+        app.state.svc = None
+
+
+class BodyLimit:
+    """Refuses request bodies over ``limit`` bytes with 413 (declared or streamed)."""
+
+    def __init__(self, app, limit_of):
+        self.app = app
+        self.limit_of = limit_of
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        limit = self.limit_of()
+        for k, v in scope["headers"]:
+            if k == b"content-length":
+                try:
+                    n = int(v)
+                except ValueError:
+                    n = limit + 1
+                if n > limit:
+                    return await _too_large(send, limit)
+                return await self.app(scope, receive, send)
+        seen = 0
+
+        async def limited():
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > limit:
+                    raise _TooLargeError
+            return msg
+
+        try:
+            await self.app(scope, limited, send)
+        except _TooLargeError:
+            await _too_large(send, limit)
+
+
+class _TooLargeError(Exception):
+    pass
+
+
+async def _too_large(send, limit):
+    body = JSONResponse({"detail": f"request body over {limit} bytes"}, status_code=413).body
+    await send({"type": "http.response.start", "status": 413,
+                "headers": [(b"content-type", b"application/json"),
+                            (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})
+
+
+def _install_handlers(app: FastAPI) -> None:
+    @app.exception_handler(BadInputError)
+    async def _bad_input(request: Request, e: BadInputError):
+        return JSONResponse({"detail": e.detail()}, status_code=422)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, e: RequestValidationError):
+        detail = [
+            {"loc": list(err.get("loc", ())), "msg": err.get("msg", ""),
+             "type": err.get("type", "value_error")}
+            for err in e.errors()
+        ]
+        return JSONResponse({"detail": detail}, status_code=422)
+
+    @app.exception_handler(SlotConflictError)
+    async def _conflict(request: Request, e: SlotConflictError):
+        return JSONResponse({"detail": str(e)}, status_code=409)
+
+    @app.exception_handler(PlantNotFoundError)
+    async def _not_found(request: Request, e: PlantNotFoundError):
+        return JSONResponse({"detail": str(e)}, status_code=404)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, e: StarletteHTTPException):
+        return JSONResponse({"detail": e.detail}, status_code=e.status_code,
+                            headers=getattr(e, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, e: Exception):
+        log.exception("internal error on %s %s", request.method, request.url.path)
+        return JSONResponse({"detail": "internal error"}, status_code=500)
+
+
+def create_app() -> FastAPI:
+    app = FastAPI(
+        title="wncs-edge",
+        version=__version__,
+        summary="Edge controller for wireless networked control systems: mKF, GCA-DRL "
+        "codesign, max-weight channel matching.",
+        lifespan=lifespan,
+    )
+    app.include_router(step.router)
+    app.include_router(plants.router)
+    app.include_router(ops.router)
+    _install_handlers(app)
+    default_limit = Settings.model_fields["security"].default_factory().max_body_bytes
+
+    def limit_of():
+        svc = getattr(app.state, "svc", None)
+        return default_limit if svc is None else svc.settings.security.max_body_bytes
+
+    # added first = inner: the size limit wraps the step fast path
+    app.add_middleware(step.StepFastPath, root=app)
+    app.add_middleware(BodyLimit, limit_of=limit_of)
+
+    def openapi():
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, summary=app.summary,
+                                 routes=app.routes)
+            comps = schema.setdefault("components", {}).setdefault("schemas", {})
+            req = StepRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+            comps.update(req.pop("$defs", {}))
+            comps["StepRequest"] = req
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi
+    return app
+
+
+app = create_app()

@@ -1,0 +1,43 @@
+"""The controllers without a network: what the simulator's in-process transport calls.
+
+Same plants, policies, fallback and slot semantics as the HTTP and zenoh fronts
+(it is the same :class:`~service.controller.Plants`); requests and replies are
+plain dicts with the HTTP field names.
+"""
+
+from __future__ import annotations
+
+import json
+
+from .config import Settings
+from .controller import Plants
+from .metrics import Metrics
+from .runtime import ModelStore
+from .schemas import PlantConfig, StepRequest
+
+
+class InprocService:
+    def __init__(self, settings: Settings | None = None):
+        s = settings or Settings()
+        self.metrics = Metrics()
+        self.plants = Plants(
+            scenarios_dir=s.scenarios_dir, models_dir=s.models_dir,
+            model_default=s.model.default, loss_rates_file=s.model.loss_rates,
+            models=ModelStore(s.model.intra_op_threads), metrics=self.metrics,
+            slot_ms=s.slot.slot_ms,
+        )
+
+    def create(self, plant_id: str, spec: dict) -> dict:
+        """PUT /v1/plants/{plant_id}; raises BadInputError or pydantic.ValidationError."""
+        return self.plants.put(plant_id, PlantConfig.model_validate(spec)).summary()
+
+    def reset(self, plant_id: str) -> None:
+        self.plants.get(plant_id).reset()
+
+    def step(self, plant_id: str, body: dict) -> dict:
+        """POST /v1/plants/{plant_id}/step; raises like the HTTP route would answer 4xx."""
+        reply, _ = self.plants.get(plant_id).step(StepRequest.model_validate(body))
+        return json.loads(reply)
+
+    def state(self, plant_id: str) -> dict:
+        return self.plants.get(plant_id).state()

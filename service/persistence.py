@@ -1,0 +1,104 @@
+"""Controller state that survives restarts: one JSON file per plant in a state directory.
+
+Files are written atomically (temporary file in the same directory, fsync,
+rename, fsync of the directory), so a ``kill -9`` at any moment leaves either
+the previous file or the new one, never a torn one. Snapshots are taken on the
+event loop (consistent with the controller) and written by one background
+thread, so the slot path never waits for the disk.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import threading
+from pathlib import Path
+
+log = logging.getLogger("service.persistence")
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class StateStore:
+    """Writes plant snapshots every ``every`` stepped slots and on shutdown."""
+
+    def __init__(self, directory: Path, every: int, metrics=None):
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.every = every
+        self.metrics = metrics
+        self._since: dict[str, int] = {}
+        self._q: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._writer, name="state-writer", daemon=True)
+        self._thread.start()
+
+    def path(self, plant_id: str) -> Path:
+        return self.dir / f"{plant_id}.json"
+
+    def _write(self, snap: dict) -> None:
+        try:
+            atomic_write(self.path(snap["plant"]), json.dumps(snap).encode())
+            if self.metrics is not None:
+                self.metrics.state_writes.labels("ok").inc()
+        except OSError as e:
+            log.error("cannot write state of plant %s: %s", snap.get("plant"), e)
+            if self.metrics is not None:
+                self.metrics.state_writes.labels("error").inc()
+
+    def _writer(self):
+        while True:
+            snap = self._q.get()
+            if snap is None:
+                return
+            self._write(snap)
+
+    def stepped(self, ctl) -> None:
+        """Called after every stepped slot; queues a snapshot every ``every`` slots."""
+        n = self._since.get(ctl.id, 0) + 1
+        if n >= self.every:
+            self._q.put(ctl.snapshot())
+            n = 0
+        self._since[ctl.id] = n
+
+    def save(self, ctl) -> None:
+        """Queue a snapshot now (after create, reset)."""
+        self._since[ctl.id] = 0
+        self._q.put(ctl.snapshot())
+
+    def save_all_now(self, controllers) -> None:
+        """Drain the queue and write every plant synchronously (graceful shutdown)."""
+        self.close()
+        for ctl in controllers:
+            self._write(ctl.snapshot())
+
+    def close(self) -> None:
+        if self._thread.is_alive():
+            self._q.put(None)
+            self._thread.join(timeout=10)
+
+    def load_all(self) -> list[dict]:
+        """Every readable snapshot; unreadable files are logged and skipped."""
+        out = []
+        for p in sorted(self.dir.glob("*.json")):
+            try:
+                snap = json.loads(p.read_text())
+                if not isinstance(snap, dict) or "plant" not in snap or "state" not in snap:
+                    raise ValueError("not a plant snapshot")
+                out.append(snap)
+            except (OSError, ValueError) as e:
+                log.error("skipping unreadable state file %s: %s", p.name, e)
+        return out

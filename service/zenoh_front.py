@@ -1,0 +1,278 @@
+"""The zenoh front (SPEC §5): the same controllers as HTTP, over pub/sub and a queryable.
+
+In: ``wncs/{plant}/csi`` (``slot``, ``csi``: opens slot t, closes slot t−1),
+``wncs/{plant}/sensor/{m}`` (``slot`` it was sent in, ``value``),
+``wncs/{plant}/ack/{n}`` (``slot`` of the command). Out: ``wncs/{plant}/schedule``
+(the /step reply) and ``wncs/{plant}/actuator/{n}/cmd`` (``slot``, ``u``). The
+queryable ``wncs/{plant}/step`` takes the /step body and answers the reply (an
+error reply ``{"status", "detail"}`` for 404/409/422).
+
+zenoh callbacks run on zenoh's threads and only enqueue; one slot task on the
+event loop drains the queue, so controllers are only touched from the loop
+(as by the HTTP routes). Late, duplicate, malformed and unscheduled messages
+are dropped and counted, never fatal.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+from typing import Annotated
+
+import zenoh
+from pydantic import AllowInfNan, BaseModel, ConfigDict, Strict, StrictInt, ValidationError
+
+from .config import ZenohSettings
+from .errors import BadInputError, PlantNotFoundError, SlotConflictError
+from .schemas import Measurement, StepRequest
+
+log = logging.getLogger("service.zenoh")
+
+Finite = Annotated[float, Strict(), AllowInfNan(False)]
+
+
+class _Msg(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class CsiMsg(_Msg):
+    slot: StrictInt
+    csi: list[list[Finite]]
+
+
+class SensorMsg(_Msg):
+    slot: StrictInt
+    value: Finite
+
+
+class AckMsg(_Msg):
+    slot: StrictInt
+
+
+def zenoh_config(s: ZenohSettings) -> zenoh.Config:
+    conf = zenoh.Config.from_file(str(s.config)) if s.config is not None else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(s.mode))
+    if s.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(s.listen))
+    if s.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(s.connect))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(s.multicast_scouting))
+    return conf
+
+
+class _Pending:
+    """Packets of the open slot of one plant, waiting for the next CSI."""
+
+    __slots__ = ("slot", "meas", "acks")
+
+    def __init__(self, slot):
+        self.slot = slot
+        self.meas: dict[int, float] = {}
+        self.acks: set[int] = set()
+
+
+class ZenohFront:
+    def __init__(self, settings: ZenohSettings, services):
+        self.settings = settings
+        self.svc = services
+        self.session = None
+        self.running = False
+        self._decl = []
+        self._pub: dict[str, object] = {}
+        self._pending: dict[str, _Pending] = {}
+        self._task = None
+        self._queue: asyncio.Queue | None = None
+        self._loop = None
+
+    # ------------------------------------------------------------------ life cycle
+    async def start(self):
+        self._loop = asyncio.get_running_loop()
+        self._queue = asyncio.Queue(self.settings.queue_size)
+        conf = zenoh_config(self.settings)
+        self.session = await asyncio.to_thread(zenoh.open, conf)
+        s = self.session
+        # One subscriber for all inputs: zenoh runs each subscriber's callback on its
+        # own thread, so separate csi / sensor / ack subscribers would lose the order
+        # the simulator publishes in (all of slot t−1's packets before slot t's CSI).
+        self._decl = [
+            s.declare_subscriber("wncs/*/**", self._on_sample,
+                                 allowed_origin=zenoh.Locality.REMOTE),
+            s.declare_queryable("wncs/*/step", self._on_query),
+        ]
+        self._task = asyncio.create_task(self._slot_task(), name="zenoh-slot-task")
+        self.running = True
+        log.info("zenoh %s up (listen %s, connect %s)", self.settings.mode,
+                 self.settings.listen, self.settings.connect)
+
+    async def stop(self):
+        self.running = False
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except asyncio.CancelledError:
+                pass
+        for d in self._decl + list(self._pub.values()):
+            try:
+                d.undeclare()
+            except Exception:  # already gone with the session
+                pass
+        self._decl, self._pub = [], {}
+        if self.session is not None:
+            await asyncio.to_thread(self.session.close)
+            self.session = None
+
+    # ------------------------------------------------------------------ zenoh threads
+    def _offer(self, item):
+        try:
+            self._queue.put_nowait(item)
+        except asyncio.QueueFull:
+            self._drop(item[1].split("/")[1] if "/" in item[1] else "?", "overflow")
+
+    def _on_sample(self, sample):
+        item = ("sample", str(sample.key_expr), sample.payload.to_bytes(), None,
+                time.perf_counter_ns())
+        self._hand_over(item)
+
+    def _on_query(self, query):
+        payload = query.payload
+        item = ("query", str(query.key_expr), b"" if payload is None else payload.to_bytes(),
+                query, time.perf_counter_ns())
+        self._hand_over(item)
+
+    def _hand_over(self, item):
+        try:
+            self._loop.call_soon_threadsafe(self._offer, item)
+        except RuntimeError:  # the loop closed while zenoh still delivered (shutdown)
+            pass
+
+    # ------------------------------------------------------------------ slot task
+    async def _slot_task(self):
+        while True:
+            kind, key, payload, query, t_recv = await self._queue.get()
+            try:
+                if kind == "query":
+                    self._handle_query(key, payload, query, t_recv)
+                else:
+                    self._handle_sample(key, payload, t_recv)
+            except Exception:  # one bad message must not stop the front
+                log.exception("zenoh message on %s failed", key)
+
+    def _drop(self, plant, reason, n=1):
+        label = plant if plant in self.svc.plants else "?"
+        self.svc.metrics.zenoh_dropped.labels(label, reason).inc(n)
+
+    def _handle_sample(self, key, payload, t_recv):
+        parts = key.split("/")
+        plant, what = parts[1], parts[2]
+        if what not in ("csi", "sensor", "ack"):
+            return None  # outputs of this or another controller
+        if plant not in self.svc.plants:
+            return self._drop(plant, "unknown_plant")
+        ctl = self.svc.plants.get(plant)
+        try:
+            if what == "csi" and len(parts) == 3:
+                msg = CsiMsg.model_validate_json(payload)
+            elif what == "sensor" and len(parts) == 4:
+                msg = SensorMsg.model_validate_json(payload)
+                idx = int(parts[3])
+            elif what == "ack" and len(parts) == 4:
+                msg = AckMsg.model_validate_json(payload)
+                idx = int(parts[3])
+            else:
+                return self._drop(plant, "malformed")
+        except (ValidationError, ValueError):
+            return self._drop(plant, "malformed")
+        pend = self._pending.get(plant)
+        if pend is None or pend.slot != ctl.slot:
+            pend = self._pending[plant] = _Pending(ctl.slot)
+        if what == "csi":
+            return self._close_slot(plant, ctl, pend, msg, t_recv)
+        # a packet of slot msg.slot: only the open slot (the last answered) accepts it
+        if ctl.slot is None or msg.slot < ctl.slot:
+            return self._drop(plant, "late")
+        if msg.slot > ctl.slot:
+            return self._drop(plant, "malformed")
+        sc = ctl.sc
+        if what == "sensor":
+            if not 0 <= idx < sc.M or not ctl.D_prev[idx].any():
+                return self._drop(plant, "unscheduled")
+            if idx in pend.meas:
+                return self._drop(plant, "duplicate")
+            pend.meas[idx] = msg.value
+        else:
+            if not 0 <= idx < sc.N or not ctl.D_prev[sc.M + idx].any():
+                return self._drop(plant, "unscheduled")
+            if idx in pend.acks:
+                return self._drop(plant, "duplicate")
+            pend.acks.add(idx)
+
+    def _close_slot(self, plant, ctl, pend, msg: CsiMsg, t_recv: int):
+        s = msg.slot
+        if ctl.slot is not None and s <= ctl.slot:
+            return self._drop(plant, "duplicate" if s == ctl.slot else "late")
+        if ctl.slot is not None and s == ctl.slot + 1:
+            meas = [Measurement.model_construct(sensor=m, value=v)
+                    for m, v in sorted(pend.meas.items())]
+            acks = sorted(pend.acks)
+        else:
+            # first slot, or a gap: slot s−1 scheduled nothing; what waited is late
+            lost = len(pend.meas) + len(pend.acks)
+            if lost:
+                self._drop(plant, "late", lost)
+            meas, acks = [], []
+        req = StepRequest.model_construct(slot=s, csi=msg.csi, measurements=meas, acks=acks)
+        try:
+            body, stepped = ctl.step(req, None, t_recv)
+        except (BadInputError, SlotConflictError) as e:
+            log.warning("plant %s slot %d over zenoh refused: %s", plant, s, e)
+            return self._drop(plant, "malformed")
+        self._pending[plant] = _Pending(ctl.slot)
+        if self.svc.store is not None and stepped:
+            self.svc.store.stepped(ctl)
+        self._publish(f"wncs/{plant}/schedule", body)
+        sc = ctl.sc
+        for n in range(sc.N):
+            if ctl.D_prev[sc.M + n].any():
+                cmd = json.dumps({"slot": s, "u": float(ctl.u_prev_tx[n])}).encode()
+                self._publish(f"wncs/{plant}/actuator/{n}/cmd", cmd)
+
+    def _publish(self, key, payload: bytes):
+        pub = self._pub.get(key)
+        if pub is None:
+            pub = self._pub[key] = self.session.declare_publisher(key)
+        pub.put(payload)
+
+    def _handle_query(self, key, payload, query, t_recv):
+        parts = key.split("/")
+        try:
+            if len(parts) != 3:
+                raise PlantNotFoundError(key)
+            ctl = self.svc.plants.get(parts[1])
+            try:
+                req = StepRequest.model_validate_json(payload)
+            except ValidationError as e:
+                errs = e.errors(include_url=False, include_context=False, include_input=False)
+                detail = [{"loc": ["body", *err["loc"]], "msg": err["msg"], "type": err["type"]}
+                          for err in errs]
+                return self._reply_err(query, 422, detail)
+            body, stepped = ctl.step(req, payload, t_recv)
+            if stepped:
+                self._pending[parts[1]] = _Pending(ctl.slot)
+                if self.svc.store is not None:
+                    self.svc.store.stepped(ctl)
+            query.reply(query.key_expr, body)
+        except BadInputError as e:
+            self._reply_err(query, 422, e.detail())
+        except SlotConflictError as e:
+            self._reply_err(query, 409, str(e))
+        except PlantNotFoundError as e:
+            self._reply_err(query, 404, str(e))
+        finally:
+            query.drop()
+
+    @staticmethod
+    def _reply_err(query, status, detail):
+        query.reply_err(json.dumps({"status": status, "detail": detail}).encode())

@@ -1,0 +1,103 @@
+"""Helpers shared by the service tests and the latency benchmark (not a test module)."""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+
+import numpy as np
+
+from service.app import create_app
+from service.config import PACKAGE_ROOT, Settings, get_settings
+
+ROOT = PACKAGE_ROOT
+
+
+def make_app(**overrides):
+    """A fresh app whose settings are ``Settings(**overrides)`` (lifespan not run yet)."""
+    settings = Settings(**overrides)
+    app = create_app()
+    app.dependency_overrides[get_settings] = lambda: settings
+    return app
+
+
+def csi_rows(rng, D, L, lo=-10, hi=0):
+    """Random CSI (D, L) over the shipped gain levels 1e-10 … 1e-1."""
+    return (10.0 ** rng.integers(lo, hi, size=(D, L))).tolist()
+
+
+def outcome(reply: dict, delivered=lambda kind, i: True, value=0.25):
+    """Measurements and ACKs of every scheduled device of ``reply`` that ``delivered``."""
+    meas = [
+        {"sensor": m, "value": value + 0.01 * m}
+        for m, ch in enumerate(reply["sensor_channels"])
+        if ch is not None and delivered("sensor", m)
+    ]
+    acks = [
+        n for n, ch in enumerate(reply["actuator_channels"])
+        if ch is not None and delivered("actuator", n)
+    ]
+    return meas, acks
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def tiny_actor(path: Path, scenario, *, knowledge="success", scenario_hash=None,
+               aoi=False, seed=0, bad_shape=False, logit=None, F=None, mapping="gca"):
+    """Write a tiny actor with the SPEC §3 ONNX interface.
+
+    ``a_com = sigmoid(logit + 0·csi)`` with a fixed (M+N)×L logit, ``a_ctrl = x_hat @ F``.
+    Returns (logit, F) so a test can compute the expected reply.
+    """
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    sc = scenario
+    rng = np.random.default_rng(seed)
+    D = sc.D + (1 if bad_shape else 0)
+    logit = rng.normal(0, 2, (D, sc.L)).astype(np.float32) if logit is None else logit
+    F = rng.normal(0, 1, (sc.K, sc.N)).astype(np.float32) if F is None else F
+    inputs = [
+        helper.make_tensor_value_info("x_hat", TensorProto.FLOAT, ["B", sc.K]),
+        helper.make_tensor_value_info("P", TensorProto.FLOAT, ["B", sc.K, sc.K]),
+        helper.make_tensor_value_info("u_prev", TensorProto.FLOAT, ["B", sc.N]),
+        helper.make_tensor_value_info("csi", TensorProto.FLOAT, ["B", D, sc.L]),
+    ]
+    if aoi:
+        inputs.append(helper.make_tensor_value_info("aoi", TensorProto.FLOAT, ["B", sc.D]))
+    outputs = [
+        helper.make_tensor_value_info("a_com", TensorProto.FLOAT, ["B", D, sc.L]),
+        helper.make_tensor_value_info("a_ctrl", TensorProto.FLOAT, ["B", sc.N]),
+    ]
+    inits = [
+        numpy_helper.from_array(logit, "logit"),
+        numpy_helper.from_array(F, "F"),
+        numpy_helper.from_array(np.zeros((), np.float32), "zero"),
+    ]
+    nodes = [
+        helper.make_node("Mul", ["csi", "zero"], ["csi0"]),
+        helper.make_node("Add", ["csi0", "logit"], ["z"]),
+        helper.make_node("Sigmoid", ["z"], ["a_com"]),
+        helper.make_node("MatMul", ["x_hat", "F"], ["a_ctrl"]),
+    ]
+    graph = helper.make_graph(nodes, "tiny_actor", inputs, outputs, inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 9
+    meta = {"knowledge": knowledge,
+            "scenario_hash": scenario.content_hash() if scenario_hash is None else scenario_hash,
+            "scenario": scenario.name, "mapping": mapping}
+    for k, v in meta.items():
+        p = model.metadata_props.add()
+        p.key, p.value = k, v
+    onnx.checker.check_model(model)
+    Path(path).write_bytes(model.SerializeToString())
+    return logit, F
+
+
+def dumps(obj) -> bytes:
+    return json.dumps(obj).encode()

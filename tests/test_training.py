@@ -1,0 +1,238 @@
+"""Training: partial gradient, cascade, embedding, smoke run → export → ONNX, resume, refusals."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("onnxruntime")
+
+from sim.calibrate import load_loss_rates  # noqa: E402
+from sim.env import BatchedEnv, run_policy  # noqa: E402
+from sim.paths import scenario_path  # noqa: E402
+from training import embedding  # noqa: E402
+from training.algorithm import TD3  # noqa: E402
+from training.config import TrainConfig, improved  # noqa: E402
+from training.onnx_policy import ModelMismatchError, OnnxPolicy  # noqa: E402
+from training.policies import Actor, TwinCritic  # noqa: E402
+from training.train import ConfigMismatchError, Trainer, obs_tensors  # noqa: E402
+from wncs.matching import is_valid  # noqa: E402
+from wncs.policies import Observation, SuccessAwareAoI  # noqa: E402
+from wncs.scenario import from_dict, load  # noqa: E402
+
+SC = load(scenario_path("L5-N5-M5"))
+HID = (32, 32)
+
+
+def random_states(sc, n, seed=0):
+    rng = np.random.default_rng(seed)
+    G = rng.standard_normal((n, sc.K, sc.K))
+    return Observation(
+        t=np.zeros(n, dtype=np.int64),
+        x_hat=3.0 * rng.standard_normal((n, sc.K)),
+        P=G @ np.swapaxes(G, 1, 2) + np.eye(sc.K),
+        u_prev=rng.standard_normal((n, sc.N)),
+        csi=np.asarray(sc.gains)[rng.integers(0, sc.H, size=(n, sc.D, sc.L))],
+        aoi=rng.integers(0, 12, size=(n, sc.D)),
+    )
+
+
+def batch_of(sc, n, seed=0):
+    o = random_states(sc, n, seed)
+    kap = embedding.kappa(sc, o.csi)
+    s = {"x_hat": o.x_hat, "P": o.P, "u_prev": o.u_prev, "csi": o.csi, "aoi": o.aoi, "kap": kap}
+    b = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in s.items()}
+    return b
+
+
+def make_td3(partial=True, cascade=True):
+    cfg = TrainConfig(hidden=HID, partial_gradient=partial, cascade=cascade, aoi=True)
+    actor = Actor(SC.K, SC.M, SC.N, SC.L, com=(SC.D, SC.L), control_output="linear",
+                  cascade=cascade, hidden=HID, use_aoi=True)
+    critic = TwinCritic(SC.K, SC.M, SC.N, SC.L, n_com=SC.D * SC.L, hidden=HID, use_aoi=True)
+    return TD3(actor, critic, cfg, SC, mapping="gca")
+
+
+class Recording(torch.nn.Module):
+    """Wraps an actor and keeps its last a_ctrl with its gradient."""
+
+    def __init__(self, actor):
+        super().__init__()
+        self.inner = actor
+        self.use_aoi, self.n_com, self.n_ctrl = actor.use_aoi, actor.n_com, actor.n_ctrl
+
+    def forward(self, *a, **k):
+        a_com, a_ctrl = self.inner(*a, **k)
+        a_ctrl.retain_grad()
+        self.a_com, self.a_ctrl = a_com, a_ctrl
+        return a_com, a_ctrl
+
+
+@pytest.mark.parametrize("partial", [True, False])
+def test_partial_gradient_masks_unscheduled_actuators(partial):
+    td3 = make_td3(partial=partial)
+    rec = Recording(td3.actor)
+    td3.actor = rec
+    batch = batch_of(SC, 64)
+    td3.actor_loss(batch, bc_weight=0.0).backward()
+    mask = td3.actuator_mask(rec.a_com, batch).numpy() > 0.5
+    g = rec.a_ctrl.grad.numpy()
+    assert (~mask).any() and mask.any()
+    if partial:
+        assert np.all(g[~mask] == 0.0)  # exactly zero, not small
+        assert np.abs(g[mask]).max() > 0
+    else:
+        assert np.abs(g[~mask]).max() > 0
+
+
+@pytest.mark.parametrize("cascade", [True, False])
+def test_cascade_carries_the_control_loss_into_the_scheduling_branch(cascade):
+    actor = Actor(SC.K, SC.M, SC.N, SC.L, com=(SC.D, SC.L), control_output="linear",
+                  cascade=cascade, hidden=HID, use_aoi=True)
+    s = obs_tensors(random_states(SC, 16), True)
+    _, a_ctrl = actor(**s)
+    (a_ctrl**2).sum().backward()
+    g = [p.grad for p in actor.com_branch.parameters()]
+    total = sum(float(x.abs().sum()) for x in g if x is not None)
+    assert (total > 0) == cascade
+
+
+def test_sa_aoi_target_reproduces_the_heuristic_matching():
+    o = random_states(SC, 200, seed=3)
+    a = embedding.sa_aoi_target(o.aoi)[:, :, None] * np.ones((1, 1, SC.L))
+    D = embedding.gca_assign(a, embedding.kappa(SC, o.csi))
+    Dh = SuccessAwareAoI(SC).schedule(o)
+    # the same optimum (ties may be broken differently after rescaling)
+    w = (o.aoi[:, :, None] + 1.0) * embedding.kappa(SC, o.csi)
+    np.testing.assert_allclose((w * D).sum(axis=(1, 2)), (w * Dh).sum(axis=(1, 2)), rtol=1e-9)
+
+
+def test_baseline_mappings_known_answers():
+    w = np.array([[[0.9, 0.2], [0.8, 0.6], [0.1, 0.4]]])
+    np.testing.assert_array_equal(embedding.thresh_assign(w)[0],
+                                  [[True, False], [False, True], [False, False]])
+    # channel 0 → device ⌊0.5·4⌋−1 = 1, channel 1 → ⌊0.55·4⌋−1 = 1 taken → idle
+    np.testing.assert_array_equal(embedding.round_assign(np.array([[0.5, 0.55]]), 3)[0],
+                                  [[False, False], [True, False], [False, False]])
+    p = np.array([[0.1, 0.9, 0.5]])
+    csi = np.array([[[1e-3, 1e-5], [1e-2, 1e-1], [1e-4, 1e-6]]])
+    np.testing.assert_array_equal(embedding.prio_assign(p, csi)[0],
+                                  [[False, False], [False, True], [True, False]])
+
+
+def smoke_config(**kw):
+    base = improved(episodes=4, n_envs=2, horizon=50, hidden=HID, bc_episodes=2,
+                    bc_pretrain_steps=20, critic_pretrain_steps=10, learning_starts=60,
+                    batch_size=32, updates_per_step=1.0, eval_every=2, val_episodes=3,
+                    eval_episodes=4, checkpoint_every=2)
+    return replace(base, **kw)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("smoke")
+    tr = Trainer(smoke_config(), out, progress=False)
+    report = tr.run()
+    return out, tr, report
+
+
+def test_smoke_training_exports_an_onnx_policy_that_matches_torch(smoke_run):
+    import onnxruntime as ort
+
+    out, tr, report = smoke_run
+    for f in ("actor.onnx", "curve.csv", "curve.png", "checkpoint.pt", "eval.json"):
+        assert (out / f).exists(), f
+    assert np.isfinite(report["J"]) and report["updates"] > 0
+    sess = ort.InferenceSession(str(out / "actor.onnx"), providers=["CPUExecutionProvider"])
+    meta = sess.get_modelmeta().custom_metadata_map
+    assert meta["scenario_hash"] == SC.content_hash() and meta["knowledge"] == "success"
+    assert {i.name for i in sess.get_inputs()} == {"x_hat", "P", "u_prev", "csi", "aoi"}
+    o = random_states(SC, 1000, seed=5)
+    feeds = {k: np.asarray(getattr(o, k), dtype=np.float32)
+             for k in ("x_hat", "P", "u_prev", "csi", "aoi")}
+    a_com, a_ctrl = sess.run(["a_com", "a_ctrl"], feeds)
+    with torch.no_grad():
+        t_com, t_ctrl = tr.actor(**{k: torch.from_numpy(v) for k, v in feeds.items()})
+    assert np.abs(a_com - t_com.numpy()).max() <= 1e-5
+    assert np.abs(a_ctrl - t_ctrl.numpy()).max() <= 1e-5
+    assert a_com.shape == (1000, SC.D, SC.L) and a_ctrl.shape == (1000, SC.N)
+
+
+def test_onnx_policy_acts_within_the_constraints(smoke_run):
+    out, _, _ = smoke_run
+    pol = OnnxPolicy(out / "actor.onnx", SC)
+    o = random_states(SC, 300, seed=9)
+    D, u = pol.act(o)
+    assert D.shape == (300, SC.D, SC.L) and all(is_valid(d) for d in D)
+    assert np.all(u[~D[:, SC.M:].any(axis=2)] == 0.0) and np.all(np.isfinite(u))
+    res = run_policy(BatchedEnv(SC, 3), pol, seed=0, slots=20)
+    assert np.all(np.isfinite(res["cost"]))
+
+
+def test_resume_continues_from_the_checkpoint_step(smoke_run, tmp_path):
+    out, tr, _ = smoke_run
+    ck = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert ck["round"] == 2
+    tr2 = Trainer(smoke_config(episodes=6), out, progress=False)
+    tr2.restore(out / "checkpoint.pt")
+    assert tr2.round == 2 and tr2.td3.n_updates == ck["td3"]["n_updates"]
+    costs, _, losses = tr2.play_round()
+    assert tr2.td3.n_updates > ck["td3"]["n_updates"] and losses
+    tr3 = Trainer(smoke_config(episodes=6, eval_episodes=2), tmp_path, progress=False)
+    (tmp_path / "checkpoint.pt").write_bytes((out / "checkpoint.pt").read_bytes())
+    rep = tr3.run(resume=True)
+    assert [r["episode"] for r in tr3.rows] == [2, 4, 6]
+    assert rep["episodes_trained"] == 6  # whole rounds of n_envs plants
+
+
+def _other_scenario_same_sizes():
+    d = json.loads(scenario_path("L5-N5-M5").read_text())
+    d["A"][0][0] += 1e-3
+    return from_dict(d)
+
+
+def test_a_mismatched_scenario_is_refused(smoke_run):
+    out, tr, _ = smoke_run
+    with pytest.raises(ModelMismatchError, match="hash") as e:
+        OnnxPolicy(out / "actor.onnx", _other_scenario_same_sizes())
+    assert "\n" not in str(e.value)
+    with pytest.raises(ModelMismatchError, match="M = 5.*M = 6") as e:
+        OnnxPolicy(out / "actor.onnx", load(scenario_path("L4-N5-M6")))
+    assert "\n" not in str(e.value)
+    other = Trainer(smoke_config(scenario="L4-N5-M6"), out / "other", progress=False)
+    with pytest.raises(ConfigMismatchError):
+        other.restore(out / "checkpoint.pt")
+
+
+def test_onnx_policy_imports_no_torch():
+    code = "import sys, training.onnx_policy; sys.exit('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_loss_rates_present_for_the_default_scenario():
+    assert load_loss_rates(SC) is not None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo,kw", [
+    ("td3_ctrl", {"scheduler": "aoi_greedy", "control_output": "linear", "cascade": False}),
+    ("td3_prio", {"controller": "lqr"}),
+    ("td3_prio", {"controller": "td3"}),
+    ("single_td3", {"mapping": "round"}),
+    ("single_td3", {"mapping": "thresh"}),
+    ("single_td3", {"mapping": "prio"}),
+])
+def test_baselines_train_and_export(algo, kw, tmp_path):
+    cfg = smoke_config(algo=algo, bc_episodes=0, bc_pretrain_steps=0, critic_pretrain_steps=0,
+                       bc_weight=0.0, eval_every=0, **kw)
+    rep = Trainer(cfg, tmp_path, progress=False).run()
+    assert rep["updates"] > 0 and (tmp_path / "actor.onnx").exists()
+    pol = OnnxPolicy(tmp_path / "actor.onnx", SC)
+    D, u = pol.act(random_states(SC, 50))
+    assert all(is_valid(d) for d in D)

@@ -1,0 +1,168 @@
+"""The zenoh front with two sessions over tcp/127.0.0.1 (multicast scouting off)."""
+
+from __future__ import annotations
+
+import json
+import queue
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from fastapi.testclient import TestClient
+from service_helpers import csi_rows, free_port, make_app, outcome
+
+D, L, M, N = 10, 5, 5, 5
+
+
+@pytest.fixture
+def front():
+    port = free_port()
+    app = make_app(policy="aoi_greedy+lqr",
+                   zenoh={"enabled": True, "listen": [f"tcp/127.0.0.1:{port}"]})
+    with TestClient(app) as client:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        session = zenoh.open(conf)
+        try:
+            _wait_connected(session)
+            yield client, session
+        finally:
+            session.close()
+
+
+def _wait_connected(session, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        replies = list(session.get("wncs/ghost/step", payload=b"{}", timeout=1.0))
+        if replies:
+            return
+        time.sleep(0.05)
+    raise RuntimeError("zenoh sessions did not connect")
+
+
+def _query(session, plant, body: bytes):
+    replies = list(session.get(f"wncs/{plant}/step", payload=body, timeout=5.0))
+    assert len(replies) == 1
+    r = replies[0]
+    if r.ok is not None:
+        return 200, r.ok.payload.to_bytes()
+    err = json.loads(r.err.payload.to_bytes())
+    return err["status"], err["detail"]
+
+
+def test_queryable_step_matches_http_contract(front):
+    client, session = front
+    rng = np.random.default_rng(0)
+    body = json.dumps({"slot": 4, "csi": csi_rows(rng, D, L)}).encode()
+    status, reply = _query(session, "default", body)
+    assert status == 200
+    rep = json.loads(reply)
+    assert rep["slot"] == 4 and rep["policy"] == "aoi_greedy+lqr"
+    assert _query(session, "default", body) == (200, reply)  # replay, identical bytes
+    other = json.dumps({"slot": 4, "csi": csi_rows(rng, D, L)}).encode()
+    assert _query(session, "default", other)[0] == 409
+    status, detail = _query(session, "default", b'{"slot": 5, "csi": [[1e-7]]}')
+    assert status == 422 and detail[0]["loc"] == ["body", "csi"]
+    assert _query(session, "ghost", body)[0] == 404
+    assert client.get("/v1/plants/default/state").json()["last_reply"] == rep
+    assert client.get("/readyz").json()["zenoh"] is True
+
+
+def test_pubsub_slots_match_http_twin(front):
+    client, session = front
+    client.put("/v1/plants/twin", json={"policy": "aoi_greedy+lqr"})
+    schedules: queue.Queue = queue.Queue()
+    cmds: queue.Queue = queue.Queue()
+    subs = [
+        session.declare_subscriber("wncs/default/schedule",
+                                   lambda s: schedules.put(s.payload.to_bytes())),
+        session.declare_subscriber("wncs/default/actuator/*/cmd",
+                                   lambda s: cmds.put((str(s.key_expr),
+                                                       json.loads(s.payload.to_bytes())))),
+    ]
+    time.sleep(0.3)  # subscriptions propagate to the service's session
+    rng = np.random.default_rng(1)
+    rep = None
+    for s in range(6):
+        csi = csi_rows(rng, D, L, -8, 0)
+        meas, acks = outcome(rep, lambda kind, i: i != 1) if rep else ([], [])
+        if rep is not None:
+            for mm in meas:
+                session.put(f"wncs/default/sensor/{mm['sensor']}",
+                            json.dumps({"slot": s - 1, "value": mm["value"]}))
+            for n in acks:
+                session.put(f"wncs/default/ack/{n}", json.dumps({"slot": s - 1}))
+            if meas:  # a duplicate, a late and a malformed packet: dropped, counted
+                session.put(f"wncs/default/sensor/{meas[0]['sensor']}",
+                            json.dumps({"slot": s - 1, "value": 9.0}))
+                session.put(f"wncs/default/sensor/{meas[0]['sensor']}",
+                            json.dumps({"slot": s - 2, "value": 9.0}))
+                session.put("wncs/default/sensor/0", b"not json")
+        session.put("wncs/default/csi", json.dumps({"slot": s, "csi": csi}))
+        got = schedules.get(timeout=5)
+        rep = json.loads(got)
+        twin = client.post("/v1/plants/twin/step",
+                           json={"slot": s, "csi": csi, "measurements": meas, "acks": acks})
+        strip = ("timing_us", "deadline_met")
+        assert {k: v for k, v in rep.items() if k not in strip} == {
+            k: v for k, v in twin.json().items() if k not in strip}
+        want = {(f"wncs/default/actuator/{c['actuator']}/cmd", s, c["u"])
+                for c in rep["commands"]}
+        have = set()
+        for _ in range(len(want)):
+            key, cmd = cmds.get(timeout=5)
+            have.add((key, cmd["slot"], cmd["u"]))
+        assert have == want  # floats read back exactly
+    a = client.get("/v1/plants/default/state").json()
+    b = client.get("/v1/plants/twin/state").json()
+    for k in ("slot", "x_hat", "P", "u_prev", "scheduler"):
+        assert a[k] == b[k], k
+    # a CSI for a closed slot is late, a repeat of the open one a duplicate
+    session.put("wncs/default/csi", json.dumps({"slot": 2, "csi": csi}))
+    session.put("wncs/default/csi", json.dumps({"slot": 5, "csi": csi}))
+    session.put("wncs/ghost/csi", json.dumps({"slot": 5, "csi": csi}))
+    time.sleep(0.3)
+    for sub in subs:
+        sub.undeclare()
+    text = client.get("/metrics").text
+    late = _metric(text, 'wncs_zenoh_dropped_total{plant="default",reason="late"}')
+    dup = _metric(text, 'wncs_zenoh_dropped_total{plant="default",reason="duplicate"}')
+    bad = _metric(text, 'wncs_zenoh_dropped_total{plant="default",reason="malformed"}')
+    assert late >= 4 and dup >= 5 and bad >= 4
+    assert _metric(text, 'wncs_zenoh_dropped_total{plant="?",reason="unknown_plant"}') == 1
+    assert client.get("/v1/plants/default/state").json()["slot"] == 5
+
+
+def _metric(text, name):
+    for line in text.splitlines():
+        if line.startswith(name):
+            return float(line.split()[-1])
+    return 0.0
+
+
+def test_pubsub_gap_and_unscheduled_packets(front):
+    client, session = front
+    schedules: queue.Queue = queue.Queue()
+    sub = session.declare_subscriber("wncs/default/schedule",
+                                     lambda s: schedules.put(json.loads(s.payload.to_bytes())))
+    time.sleep(0.3)
+    rng = np.random.default_rng(2)
+    session.put("wncs/default/csi", json.dumps({"slot": 1, "csi": csi_rows(rng, D, L)}))
+    rep = schedules.get(timeout=5)
+    idle = [n for n, ch in enumerate(rep["actuator_channels"]) if ch is None]
+    busy = [m for m, ch in enumerate(rep["sensor_channels"]) if ch is not None]
+    session.put(f"wncs/default/ack/{idle[0]}", json.dumps({"slot": 1}))
+    session.put(f"wncs/default/sensor/{busy[0]}", json.dumps({"slot": 1, "value": 1.0}))
+    # slot 2 never opens: slot 1's packet waits in vain and is dropped as late
+    session.put("wncs/default/csi", json.dumps({"slot": 3, "csi": csi_rows(rng, D, L)}))
+    rep = schedules.get(timeout=5)
+    sub.undeclare()
+    assert rep["slot"] == 3 and rep["missed_slots"] == 1
+    st = client.get("/v1/plants/default/state").json()
+    assert st["slot"] == 3 and st["t"] == 2
+    text = client.get("/metrics").text
+    assert _metric(text, 'wncs_zenoh_dropped_total{plant="default",reason="unscheduled"}') == 1
+    assert _metric(text, 'wncs_zenoh_dropped_total{plant="default",reason="late"}') == 1
