@@ -23,13 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from wncs.matching import DROP_BELOW, assign
-from wncs.policies import Observation, make_policy, success_weights
+from wncs.policies import KNOWLEDGE, Observation, knowledge, make_policy
 from wncs.scenario import Scenario
 
 log = logging.getLogger("service.runtime")
 
 FALLBACK_POLICY = "csi_greedy+lqr"
-KNOWLEDGE = ("success", "gain", "log-gain", "none")
 REQUIRED_INPUTS = ("x_hat", "P", "u_prev", "csi")
 OPTIONAL_INPUTS = ("aoi",)
 OUTPUTS = ("a_com", "a_ctrl")
@@ -70,17 +69,6 @@ def read_loss_rates(path: Path, scenario: Scenario) -> dict | None:
 
 
 # --------------------------------------------------------------------------- the actor
-
-
-def _knowledge(scenario: Scenario, kind: str, csi):
-    """κ(G) of SPEC §3, float64 (B, M+N, L)."""
-    if kind == "success":
-        return success_weights(scenario, csi)
-    if kind == "gain":
-        return np.asarray(csi, dtype=np.float64)
-    if kind == "log-gain":
-        return np.log10(csi) + 11.0
-    return np.ones_like(csi, dtype=np.float64)
 
 
 class OnnxActor:
@@ -274,7 +262,7 @@ class GCAPolicy:
         a_com, a_ctrl = self.actor.run(obs)
         t1 = time.perf_counter_ns()
         # a_com ⊙ κ(G) in float64, then MBGM; pairs with weight ≤ 1e-6 dropped
-        w = a_com[0] * _knowledge(self.sc, self.actor.knowledge, obs.csi[0])
+        w = a_com[0] * knowledge(self.actor.knowledge, self.sc, obs.csi[0])
         D = assign(w, DROP_BELOW)
         t2 = time.perf_counter_ns()
         scheduled = D[self.sc.M :].any(axis=1)
