@@ -1,39 +1,65 @@
 # The edge-controller runtime image: HTTP on 8000, zenoh on 7447, no torch.
-#   docker build -t wncs-edge .                        (base: python:3.11-slim)
+#   docker build -t wncs-edge .                                  (base: python:3.11-slim)
 #   docker build --build-arg BASE_IMAGE=my/python:3.11 -t wncs-edge .
 #   docker run -p 8000:8000 -p 7447:7447 wncs-edge
+# Dependencies come from a wheelhouse in build/wheels/ when it holds wheels (made outside
+# the image, e.g. `pip wheel -w build/wheels ".[service]" "setuptools>=68"`; no index is
+# contacted then), else from the package index (PIP_INDEX_URL overrides it).
+# Works with the classic builder and with BuildKit.
 ARG BASE_IMAGE=python:3.11-slim
 
 FROM ${BASE_IMAGE} AS build
 ARG PIP_INDEX_URL
-ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 PYTHONDONTWRITEBYTECODE=1
 WORKDIR /src
+# The wildcard lets the build go on when build/wheels does not exist (pyproject.toml always
+# matches); the wheels land in /tmp/wheels.
+COPY pyproject.toml build/wheel[s] /tmp/wheels/
 COPY pyproject.toml README.md ./
 COPY wncs wncs
 COPY service service
 # runtime dependencies only: the package and its 'service' extra (no train, no dev, no torch)
-RUN python3 -m venv /opt/venv \
- && /opt/venv/bin/pip install ${PIP_INDEX_URL:+--index-url "$PIP_INDEX_URL"} ".[service]" \
- && /opt/venv/bin/python -c "import importlib.util as u, sys; sys.exit(bool(u.find_spec('torch')))"
+RUN set -eu; \
+    python3 -m venv /opt/venv; \
+    if ls /tmp/wheels/*.whl >/dev/null 2>&1; then \
+      echo "installing from the wheelhouse"; \
+      /opt/venv/bin/pip install --no-index --find-links /tmp/wheels ".[service]"; \
+    else \
+      echo "installing from the package index"; \
+      /opt/venv/bin/pip install ${PIP_INDEX_URL:+--index-url "$PIP_INDEX_URL"} ".[service]"; \
+    fi; \
+    /opt/venv/bin/python -c "import importlib.util as u, sys; sys.exit('torch is installed' if u.find_spec('torch') else 0)"; \
+    /opt/venv/bin/python -c "import service.app, onnxruntime, zenoh, uvicorn, prometheus_client"; \
+    /opt/venv/bin/pip uninstall -y -q pip setuptools wheel 2>/dev/null || true; \
+    rm -rf /tmp/wheels
 
 FROM ${BASE_IMAGE}
-RUN (getent passwd wncs >/dev/null || useradd --system --uid 10001 --create-home --home-dir /app wncs) \
- && mkdir -p /app /var/lib/wncs && chown wncs /app /var/lib/wncs
+LABEL org.opencontainers.image.title="wncs-edge" \
+      org.opencontainers.image.description="Edge controller for wireless networked control systems: HTTP /step (8000) and zenoh (7447)"
+RUN set -eu; \
+    getent group wncs >/dev/null || groupadd --system --gid 10001 wncs; \
+    getent passwd wncs >/dev/null || useradd --system --uid 10001 --gid 10001 \
+        --create-home --home-dir /home/wncs --shell /usr/sbin/nologin wncs; \
+    mkdir -p /app /var/lib/wncs; \
+    chown 10001:10001 /var/lib/wncs
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /app
-COPY --chown=wncs scenarios scenarios
-COPY --chown=wncs models models
+# read-only for the service user: only the state directory is writable
+COPY scenarios scenarios
+COPY models models
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
     WNCS_ROOT=/app \
     WNCS_HOST=0.0.0.0 \
     WNCS_PORT=8000 \
     WNCS_ZENOH__ENABLED=true \
     WNCS_ZENOH__LISTEN='["tcp/0.0.0.0:7447"]' \
     WNCS_STATE__DIR=/var/lib/wncs
-USER wncs
+USER 10001:10001
 EXPOSE 8000 7447
 VOLUME ["/var/lib/wncs"]
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
   CMD ["python", "-c", "import sys, urllib.request as u; sys.exit(0 if u.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status == 200 else 1)"]
+STOPSIGNAL SIGTERM
 CMD ["python", "-m", "service"]
