@@ -236,3 +236,45 @@ def test_baselines_train_and_export(algo, kw, tmp_path):
     pol = OnnxPolicy(tmp_path / "actor.onnx", SC)
     D, u = pol.act(random_states(SC, 50))
     assert all(is_valid(d) for d in D)
+
+
+def test_export_with_voi_and_kappa_features_matches_torch(tmp_path):
+    import onnxruntime as ort
+
+    from training.export import export_actor
+    from wncs.lqr import dlqr
+
+    _, S = dlqr(SC.A, SC.B, SC.Q, SC.R, SC.beta)
+    radio = (10.0 ** ((SC.p_max_dbm - SC.noise_dbm) / 10.0), SC.rate, SC.blocklength)
+    voi = {"C": SC.C, "S": S, "V": SC.V, "B": SC.B, "A": SC.A, "R": SC.R}
+    actor = Actor(SC.K, SC.M, SC.N, SC.L, com=(SC.D, SC.L), control_output="gain",
+                  hidden=HID, use_aoi=True, radio=radio, voi=voi, F=np.ones((SC.N, SC.K)))
+    torch.nn.init.normal_(actor.ctrl_branch[-1].weight, std=0.1)
+    path = export_actor(actor, tmp_path / "a.onnx", SC, {"algo": "gca", "mapping": "gca",
+                                                         "knowledge": "success"})
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    o = random_states(SC, 1000, seed=11)
+    feeds = {k: np.asarray(getattr(o, k), dtype=np.float32)
+             for k in ("x_hat", "P", "u_prev", "csi", "aoi")}
+    a_com, a_ctrl = sess.run(["a_com", "a_ctrl"], feeds)
+    with torch.no_grad():
+        t_com, t_ctrl = actor(**{k: torch.from_numpy(v) for k, v in feeds.items()})
+    assert np.abs(a_com - t_com.numpy()).max() <= 1e-5
+    assert np.abs(a_ctrl - t_ctrl.numpy()).max() <= 1e-5
+
+
+def test_divergence_stops_and_keeps_the_last_good_checkpoint(smoke_run, tmp_path, capsys):
+    from training.algorithm import DivergedError
+
+    out, _, _ = smoke_run
+    (tmp_path / "checkpoint.pt").write_bytes((out / "checkpoint.pt").read_bytes())
+    tr = Trainer(smoke_config(episodes=8), tmp_path, progress=False)
+
+    def nan_loss(batch):
+        return torch.tensor(float("nan")), torch.zeros(1)
+
+    tr.td3.critic_loss = nan_loss
+    with pytest.raises(DivergedError):
+        tr.run(resume=True)
+    assert "diverged" in capsys.readouterr().err
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=False)["round"] == 2

@@ -1,4 +1,4 @@
-"""Replay buffer on preallocated torch tensors: batched add, batched sample, no per-sample Python."""
+"""Replay buffer on preallocated torch tensors: batched add and sample, no per-sample Python."""
 
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, fields
 
 ALGOS = ("gca", "td3_ctrl", "td3_prio", "single_td3")
 KNOWLEDGE = ("success", "gain", "log-gain", "none")
-CONTROL_OUTPUTS = ("linear", "tanh", "residual", "gain")
+CONTROL_OUTPUTS = ("linear", "tanh", "residual", "gain", "subset")
 MAPPINGS = ("round", "thresh", "prio")
 
 
@@ -73,7 +73,12 @@ class TrainConfig:
     """Add the per-device AoI to the actor and critic inputs (ONNX input ``aoi``)."""
     control_output: str = "linear"
     """a_ctrl = u_scale·h (linear) | u_max·tanh(h) | −F x̂ + u_scale·tanh(h) (residual) |
-    −(F + g_scale·tanh(H)) x̂ (gain: a state-dependent gain around the loss-aware LQR)."""
+    −(F + g_scale·tanh(H)) x̂ (gain: a state-dependent gain around the loss-aware LQR) |
+    subset: soft schedule-aware LQR over the actuators the branch predicts will be
+    scheduled (trained to predict the matching) plus a gain residual."""
+    kappa_feature: bool = False
+    """Add κ̂ = 1 − ε(γ) of every pair (computed in the graph from the CSI) to the actor's
+    features, and a_com ⊙ κ̂ to the cascade input."""
     n_envs: int = 1
     """Plants stepped in lock-step by the batched environment."""
     updates_per_step: float = 1.0
@@ -90,6 +95,14 @@ class TrainConfig:
     loss-aware LQR Riccati solution: an analytic action-gradient for the control part."""
     bc_episodes: int = 0
     """Episodes played by the heuristic sa_aoi+sa_lqr at the start (counted in ``episodes``)."""
+    teacher: str = "sa_aoi"
+    """Heuristic the actor is cloned from: sa_aoi (+sa_lqr) or voi (+sa_lqr, value of
+    information). The a_com target is the teacher's matching weight normalised by its
+    per-plant maximum, so that the embedding reproduces the teacher's matching."""
+    voi_feature: bool = False
+    """Add log value-of-information of every device (from x̂, P, in the graph) to the features."""
+    bc_log: bool = False
+    """Behaviour-cloning loss of a_com on log values (for teachers whose weights span decades)."""
     bc_pretrain_steps: int = 0
     """Behaviour-cloning gradient steps of the actor after the heuristic episodes."""
     bc_weight: float = 0.0
@@ -149,12 +162,13 @@ def paper_faithful(**kw) -> TrainConfig:
 def improved(**kw) -> TrainConfig:
     """This project's configuration for the calibrated regime (docs: SPEC §7's lessons)."""
     base = dict(
-        aoi=True, control_output="gain", n_envs=32, updates_per_step=4.0, batch_size=256,
+        aoi=True, control_output="gain", kappa_feature=True,
+        n_envs=32, updates_per_step=2.0, batch_size=256,
         scale_reward=True, huber=True, critic_baseline=True, exploration_noise=0.05,
         target_policy_noise=0.05, target_noise_clip=0.1,
-        bc_episodes=160, bc_pretrain_steps=6000, bc_weight=1.0, q_weight=0.5,
-        critic_pretrain_steps=3000, actor_lr=1e-4, critic_lr=5e-4, eval_every=160,
-        learning_starts=2000,
+        bc_episodes=320, bc_pretrain_steps=8000, bc_weight=1.0, q_weight=0.05,
+        critic_pretrain_steps=3000, actor_lr=3e-5, critic_lr=5e-4, eval_every=160,
+        learning_starts=2000, val_episodes=100,
     )
     base.update(kw)
     return TrainConfig(**base)

@@ -2,7 +2,7 @@
 
 The actor is the whole policy up to κ, matching and masking: it takes the raw MDP
 state (x̂ (B, K), P (B, K, K), u_rx(t−1) (B, N), linear CSI (B, M+N, L), optional
-AoI (B, M+N)) and does its own input normalisation (asinh-scaled x̂, P and u,
+AoI (B, M+N)) and does its own input normalisation (symlog-scaled x̂, P and u,
 log10 CSI, log1p AoI) and output scaling, so that the exported ONNX graph is the
 policy (STYLE item 6).
 
@@ -15,11 +15,17 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 
 LN10 = math.log(10.0)
 X_CLAMP = 1e6  # the analytic critic baseline is evaluated on x̂ clamped here (float32 range)
+
+
+def symlog(x):
+    """sign(x)·log(1 + |x|): asinh-like compression of heavy tails, exportable to ONNX."""
+    return torch.sign(x) * torch.log1p(torch.abs(x))
 
 
 def mlp(n_in: int, hidden, n_out: int, layernorm: bool) -> nn.Sequential:
@@ -38,29 +44,69 @@ def mlp(n_in: int, hidden, n_out: int, layernorm: bool) -> nn.Sequential:
 class Features(nn.Module):
     """Raw state → normalised feature vector (B, F); scales are buffers, exported with the graph.
 
-    x̂ → asinh(x̂ / x_scale), P → asinh(P / p_scale), u_prev → asinh(u / u_scale),
+    x̂ → symlog(x̂ / x_scale), P → symlog(P / p_scale), u_prev → symlog(u / u_scale),
     CSI → (log10 g + 5.5) / 3, AoI → log1p(AoI) / 2.
     """
 
-    def __init__(self, K, M, N, L, x_scale=1.0, p_scale=1.0, u_scale=1.0, use_aoi=False):
+    def __init__(self, K, M, N, L, x_scale=1.0, p_scale=1.0, u_scale=1.0, use_aoi=False,
+                 radio=None, voi=None):
         super().__init__()
         self.K, self.M, self.N, self.L = K, M, N, L
         self.use_aoi = use_aoi
+        # radio = (P_max/σ² linear, b/l, l): adds κ̂ = 1 − ε(γ) of every pair as a feature
+        self.radio = None if radio is None else tuple(float(v) for v in radio)
         self.register_buffer("x_scale", torch.tensor(float(x_scale)))
         self.register_buffer("p_scale", torch.tensor(float(p_scale)))
         self.register_buffer("u_scale", torch.tensor(float(u_scale)))
         self.dim = K + K * K + N + (M + N) * L + ((M + N) if use_aoi else 0)
+        if self.radio is not None:
+            self.dim += (M + N) * L
+        # voi = dict(C, S, V, B, A, R): log value of information per device as a feature
+        self.use_voi = voi is not None
+        if voi is not None:
+            f32 = torch.float32
+            S = torch.as_tensor(voi["S"], dtype=f32)
+            self.register_buffer("vC", torch.as_tensor(voi["C"], dtype=f32))
+            self.register_buffer("vS", S)
+            self.register_buffer("vV", torch.as_tensor(np.diag(voi["V"]).copy(), dtype=f32))
+            B_, A_ = voi["B"], voi["A"]
+            self.register_buffer("vH", torch.as_tensor(B_.T @ voi["S"] @ A_, dtype=f32))
+            bsb = np.einsum("kn,kj,jn->n", B_, voi["S"], B_) + np.diag(voi["R"])
+            self.register_buffer("vden", torch.as_tensor(bsb, dtype=f32))
+            self.dim += M + N
+
+    def voi_values(self, x_hat, P):
+        """One-slot value of each device's delivery (wncs.policies.ValueOfInformation)."""
+        PC = P @ self.vC.T
+        den = torch.einsum("mk,bkm->bm", self.vC, PC) + self.vV
+        v_s = torch.einsum("bkm,kj,bjm->bm", PC, self.vS, PC) / den
+        v_a = (x_hat @ self.vH.T) ** 2 / self.vden
+        return torch.clamp(torch.cat([v_s, v_a], dim=1), 0.0, 1e30)
+
+    def kappa_hat(self, csi):
+        """Success probability Φ(z) of every (device, channel) pair (paper eq. 3), float32."""
+        snr, rate, blocklength = self.radio
+        g = csi * snr
+        disp = (1.0 - (1.0 + g) ** -2) * (1.0 / math.log(2.0)) ** 2
+        z = (torch.log1p(g) / math.log(2.0) - rate) / torch.sqrt(disp / blocklength + 1e-30)
+        return 0.5 * (1.0 + torch.erf(z / math.sqrt(2.0)))
 
     def forward(self, x_hat, P, u_prev, csi, aoi=None):
         B = x_hat.shape[0]
         parts = [
-            torch.asinh(x_hat / self.x_scale),
-            torch.asinh(P.reshape(B, -1) / self.p_scale),
-            torch.asinh(u_prev / self.u_scale),
+            symlog(x_hat / self.x_scale),
+            symlog(P.reshape(B, -1) / self.p_scale),
+            symlog(u_prev / self.u_scale),
             (torch.log(torch.clamp(csi, min=1e-30)) / LN10 + 5.5).reshape(B, -1) / 3.0,
         ]
         if self.use_aoi:
             parts.append(torch.log1p(torch.clamp(aoi, min=0.0)) / 2.0)
+        if self.radio is not None:
+            parts.append(self.kappa_hat(csi).reshape(B, -1))
+        if self.use_voi:
+            x = torch.clamp(x_hat, -X_CLAMP, X_CLAMP)
+            lv = torch.log(self.voi_values(x, torch.clamp(P, -X_CLAMP, X_CLAMP)) + 1e-3)
+            parts.append((lv - lv.mean(dim=1, keepdim=True)) / 4.0)
         return torch.cat(parts, dim=1)
 
 
@@ -86,7 +132,12 @@ class Actor(nn.Module):
     control_output : str
         ``linear`` u = u_scale·h; ``tanh`` u = u_max·tanh(h); ``residual``
         u = −F x̂ + u_scale·tanh(h); ``gain`` u = −(F + g_scale ⊙ tanh(H(s))) x̂;
-        ``fixed`` u = −F x̂ (no control branch: td3_prio+lqr / +modified_lqr).
+        ``fixed`` u = −F x̂ (no control branch: td3_prio+lqr / +modified_lqr);
+        ``subset`` a soft schedule-aware LQR: the branch predicts which actuators the
+        matching will schedule, p ∈ (0, 1)^N, and u = −G(p)⁻¹ (p ⊙ H x̂) − (g_scale ⊙
+        tanh(H_res)) x̂ with G(p) = diag(p) Gs diag(p) + diag(1 − p), Gs = R + β BᵀSB,
+        H = β BᵀSA — at binary p exactly sa_lqr over the predicted set, solved in
+        the graph by unrolled conjugate gradients (ONNX has no linear solve).
     cascade : bool
         The control branch sees [features, a_com] (gradient flows into the scheduling branch).
     shared : bool
@@ -99,7 +150,8 @@ class Actor(nn.Module):
 
     def __init__(self, K, M, N, L, *, com, control_output="linear", cascade=True,
                  layernorm=True, hidden=(300, 200, 100), use_aoi=False, shared=False,
-                 x_scale=1.0, p_scale=1.0, u_scale=1.0, u_max=100.0, F=None, g_scale=None):
+                 x_scale=1.0, p_scale=1.0, u_scale=1.0, u_max=100.0, F=None, g_scale=None,
+                 subset=None, radio=None, voi=None):
         super().__init__()
         self.K, self.M, self.N, self.L = K, M, N, L
         self.com = tuple(com) if com is not None else None
@@ -108,14 +160,23 @@ class Actor(nn.Module):
         self.cascade = bool(cascade and self.com is not None and not shared)
         self.shared = shared
         self.use_aoi = use_aoi
-        self.features = Features(K, M, N, L, x_scale, p_scale, u_scale, use_aoi)
+        self.features = Features(K, M, N, L, x_scale, p_scale, u_scale, use_aoi, radio, voi)
+        # the cascade also passes a_com ⊙ κ̂ (the matching weights) when κ̂ is a feature
+        self.cascade_kappa = bool(self.cascade and radio is not None and len(self.com) == 2)
+        self.detach_cascade = False  # behaviour-cloning pretraining keeps the branches apart
         self.register_buffer("u_scale", torch.tensor(float(u_scale)))
         self.register_buffer("u_max", torch.tensor(float(u_max)))
         F = torch.zeros(N, K) if F is None else torch.as_tensor(F, dtype=torch.float32)
         self.register_buffer("F", F.clone())
         g = torch.ones(N, K) if g_scale is None else torch.as_tensor(g_scale, dtype=torch.float32)
         self.register_buffer("g_scale", g.clone())
-        n_ctrl = {"gain": N * K, "fixed": 0}.get(control_output, N)
+        if subset is not None:
+            self.register_buffer("Gs", torch.as_tensor(subset[0], dtype=torch.float32))
+            self.register_buffer("Hs", torch.as_tensor(subset[1], dtype=torch.float32))
+        elif control_output == "subset":
+            raise ValueError("control_output 'subset' needs subset=(Gs, H)")
+        self.sched_logits = None  # last predicted schedule logits (subset), for the aux loss
+        n_ctrl = {"gain": N * K, "fixed": 0, "subset": N + N * K}.get(control_output, N)
         self.n_ctrl = n_ctrl
         fd = self.features.dim
         if shared:
@@ -127,13 +188,18 @@ class Actor(nn.Module):
             last = self.ctrl_head
         else:
             self.com_branch = mlp(fd, hidden, self.n_com, layernorm) if self.n_com else None
-            n_in = fd + (self.n_com if self.cascade else 0)
+            n_in = fd + (self.n_com if self.cascade else 0) + \
+                (self.n_com if self.cascade_kappa else 0)
             self.ctrl_branch = mlp(n_in, hidden, n_ctrl, layernorm) if n_ctrl else None
             last = self.ctrl_branch[-1] if n_ctrl else None
         if last is not None and control_output in ("gain", "residual"):
             # start exactly at the base gain
             nn.init.zeros_(last.weight)
             nn.init.zeros_(last.bias)
+        if last is not None and control_output == "subset":
+            with torch.no_grad():  # the gain residual starts at zero
+                last.weight[N:].zero_()
+                last.bias[N:].zero_()
 
     def forward(self, x_hat, P, u_prev, csi, aoi=None):
         """Raw float32 state → (a_com (B, *com) in [0, 1], a_ctrl (B, N) in actuator units)."""
@@ -147,7 +213,14 @@ class Actor(nn.Module):
             logits = self.com_branch(f) if self.com_branch is not None else None
             h = None
             if self.ctrl_branch is not None:
-                g = torch.cat([f, torch.sigmoid(logits)], dim=1) if self.cascade else f
+                g = f
+                if self.cascade:
+                    a = torch.sigmoid(logits)
+                    a = a.detach() if self.detach_cascade else a
+                    g = torch.cat([f, a], dim=1)
+                    if self.cascade_kappa:
+                        kap = self.features.kappa_hat(csi).reshape(B, -1)
+                        g = torch.cat([g, a * kap], dim=1)
                 h = self.ctrl_branch(g)
         if logits is None:
             a_com = x_hat.new_zeros((B, self.M + self.N, self.L))
@@ -166,11 +239,36 @@ class Actor(nn.Module):
         if co == "gain":
             Fs = self.F + self.g_scale * torch.tanh(h.reshape(-1, self.N, self.K))
             return -torch.einsum("bnk,bk->bn", Fs, x_hat)
+        if co == "subset":
+            N, K = self.N, self.K
+            self.sched_logits = h[:, :N]
+            p = torch.sigmoid(h[:, :N])
+            G = p[:, :, None] * self.Gs[None] * p[:, None, :] + torch.diag_embed(1.0 - p)
+            z = _cg(G, p * (x_hat @ self.Hs.T), N + 2)
+            dF = self.g_scale * torch.tanh(h[:, N:].reshape(-1, N, K))
+            return -z - torch.einsum("bnk,bk->bn", dF, x_hat)
         return -x_hat @ self.F.T  # fixed
 
 
+def _cg(G, b, iters: int):
+    """Solve G z = b for SPD G (B, N, N) by ``iters`` unrolled conjugate-gradient steps."""
+    z = torch.zeros_like(b)
+    r = b
+    d = r
+    rr = (r * r).sum(1, keepdim=True)
+    for _ in range(iters):
+        Gd = torch.einsum("bij,bj->bi", G, d)
+        alpha = rr / ((d * Gd).sum(1, keepdim=True) + 1e-30)
+        z = z + alpha * d
+        r = r - alpha * Gd
+        rr_new = (r * r).sum(1, keepdim=True)
+        d = r + (rr_new / (rr + 1e-30)) * d
+        rr = rr_new
+    return z
+
+
 class TwinCritic(nn.Module):
-    """Q1, Q2 over [features(s), a_com, asinh(a_ctrl ⊙ d_c / u_scale)].
+    """Q1, Q2 over [features(s), a_com, symlog(a_ctrl ⊙ d_c / u_scale)].
 
     With ``baseline`` each Q is −scale·[c(s, u) + β x̂'ᵀ S x̂'] + NN, x̂' = A x̂ + B u,
     u = a_ctrl ⊙ d_c: the one-step cost and a quadratic value of the next prior,
@@ -182,6 +280,7 @@ class TwinCritic(nn.Module):
                  use_aoi=False, x_scale=1.0, p_scale=1.0, u_scale=1.0, baseline=None):
         super().__init__()
         self.features = Features(K, M, N, L, x_scale, p_scale, u_scale, use_aoi)
+        self.n_com = n_com
         n_in = self.features.dim + n_com + N
         self.q1 = mlp(n_in, hidden, 1, layernorm)
         self.q2 = mlp(n_in, hidden, 1, layernorm)
@@ -198,7 +297,8 @@ class TwinCritic(nn.Module):
         x_hat = state["x_hat"]
         B = x_hat.shape[0]
         f = self.features(x_hat, state["P"], state["u_prev"], state["csi"], state.get("aoi"))
-        z = torch.cat([f, a_com.reshape(B, -1), torch.asinh(u / self.u_scale)], dim=1)
+        parts = [f, a_com.reshape(B, -1)] if self.n_com else [f]
+        z = torch.cat(parts + [symlog(u / self.u_scale)], dim=1)
         q1, q2 = self.q1(z)[:, 0], self.q2(z)[:, 0]
         if self.has_baseline:
             b = self.baseline(state, u)
