@@ -22,8 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+from wncs.mappings import KNOWLEDGE, knowledge
 from wncs.matching import DROP_BELOW, assign
-from wncs.policies import KNOWLEDGE, Observation, knowledge, make_policy
+from wncs.policies import Observation, make_policy
 from wncs.scenario import Scenario
 
 log = logging.getLogger("service.runtime")

@@ -3,7 +3,9 @@
 Each plant has its own id, devices and radio. Plants are spread over worker
 processes; each worker drives its plants with asyncio over raw keep-alive
 HTTP/1.1 connections (one per plant), or over zenoh with one publisher per
-device (a plant is created over HTTP first), paced at the slot period. A step
+device (a plant is created over HTTP first), paced at the slot period; the
+plants' slot phases are spread evenly over the period, as independent plants'
+clocks are (over zenoh, one phase per worker). A step
 counts as a deadline miss when its reply comes later than the slot budget or
 says ``deadline_met: false``. The capacity is the largest plant
 count whose misses stay at or below 0.1 % and whose p99 latency stays within
@@ -37,7 +39,8 @@ def _cpu_s(pid: int | None = None) -> float:
         return float("nan")
 
 
-async def _http_plant(host, port, pid, sc, seed, episode, slots, slot_s, t0, out, token):
+async def _http_plant(host, port, pid, sc, seed, episode, slots, slot_s, t0, out, token,
+                      phase=0.0):
     from wncs.matching import from_channels
 
     from .env import EVAL, PlantRadio
@@ -71,6 +74,7 @@ async def _http_plant(host, port, pid, sc, seed, episode, slots, slot_s, t0, out
     meas, acks = [], []
     lat = []
     misses = errors = 0
+    t0 += phase * slot_s  # plants' slots are not aligned with each other
     for s in range(slots):
         wait = t0 + s * slot_s - time.perf_counter()
         if wait > 0:
@@ -166,20 +170,21 @@ def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0)
 
 def _worker(args):
     (host, port, plant_ids, scenario_path, policy, seed, slots, slot_ms, t0, token,
-     connect) = args
+     connect, phases) = args
     from wncs.scenario import load
 
     sc = load(scenario_path)
     c0 = _cpu_s()
     if connect:
         lat, misses, errors = _zenoh_worker(connect, f"http://{host}:{port}", plant_ids, sc,
-                                            policy, seed, slots, slot_ms, t0)
+                                            policy, seed, slots, slot_ms,
+                                            t0 + phases[0] * slot_ms / 1e3)
         return lat, misses, errors, _cpu_s() - c0
 
     async def main():
         out = {"policy": policy}
-        tasks = [_http_plant(host, port, pid, sc, seed, ep, slots, slot_ms / 1e3, t0, out, token)
-                 for ep, pid in plant_ids]
+        tasks = [_http_plant(host, port, pid, sc, seed, ep, slots, slot_ms / 1e3, t0, out, token,
+                             phase) for (ep, pid), phase in zip(plant_ids, phases, strict=True)]
         return await asyncio.gather(*tasks, return_exceptions=True)
 
     res = asyncio.run(main())
@@ -199,15 +204,19 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
     """Run one load stage of ``n_plants`` plants for ``slots`` slots; returns its figures."""
     workers = max(1, min(workers, n_plants))
     groups = [[] for _ in range(workers)]
+    phases = [[] for _ in range(workers)]
     for i in range(n_plants):
         groups[i % workers].append((offset + i, f"load{offset + i}"))
+        # slot phases spread evenly over the period (zenoh: one phase per worker)
+        phases[i % workers].append(i / n_plants if connect is None else (i % workers) / workers)
     t0 = time.perf_counter() + 0.5 + 0.02 * n_plants  # time for every plant to be created
     svc0 = _cpu_s(service_pid) if service_pid else float("nan")
     w0 = time.perf_counter()
     ctx = mp.get_context("fork")
     with ctx.Pool(workers) as pool:
         res = pool.map(_worker, [(host, port, g, scenario_path, policy, seed, slots, slot_ms,
-                                  t0, token, connect) for g in groups])
+                                  t0, token, connect, ph) for g, ph in zip(groups, phases,
+                                                                           strict=True)])
     wall = time.perf_counter() - w0
     lat = np.concatenate([np.asarray(r[0]) for r in res]) if res else np.array([])
     steps = n_plants * slots

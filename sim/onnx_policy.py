@@ -1,21 +1,57 @@
 """An exported actor (ONNX, SPEC §3 interface) as a batched policy for the simulator.
 
-κ, the matching and the masking happen outside the graph (``wncs.policies.decide``).
+``reset`` / ``act`` / ``observe`` like :class:`wncs.policies.Policy`, so an ONNX file
+can be evaluated by :func:`sim.env.run_policy` and ``python -m sim evaluate``. The
+graph gives a_com and a_ctrl; κ, the mapping (the matching, or a DRL baseline's
+mapping, named in the metadata) and the actuator masking happen here, outside the
+graph. No torch.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
-from wncs.policies import KNOWLEDGE, PolicyError, decide
+from wncs.mappings import KNOWLEDGE, MAPPINGS, assign
+from wncs.policies import PolicyError, make_scheduler
 from wncs.scenario import Scenario
+
+INPUTS = ("x_hat", "P", "u_prev", "csi")
+
+
+class ModelMismatchError(PolicyError):
+    """The model was trained for another scenario (content hash or sizes differ)."""
+
+
+def check_compatible(meta: dict, scenario: Scenario, path="model") -> None:
+    """Refuse, in one line, a model whose sizes or scenario hash differ from the scenario's."""
+    for key in ("K", "M", "N", "L"):
+        want = getattr(scenario, key)
+        have = meta.get(key)
+        if have is None or int(have) != want:
+            raise ModelMismatchError(
+                f"{path}: model has {key} = {have}, scenario '{scenario.name}' has "
+                f"{key} = {want}; train a model for this scenario")
+    h = scenario.content_hash()
+    if meta.get("scenario_hash") != h:
+        raise ModelMismatchError(
+            f"{path}: model was trained on scenario '{meta.get('scenario')}' (hash "
+            f"{str(meta.get('scenario_hash'))[:12]}), not on '{scenario.name}' (hash {h[:12]})")
 
 
 class OnnxPolicy:
-    """Deterministic policy from an ``.onnx`` actor; refuses a model made for another scenario."""
+    """An exported actor as a batched codesign policy (deterministic).
+
+    Parameters
+    ----------
+    path : str or Path
+        The .onnx file (metadata as written by ``training.export``).
+    scenario : Scenario
+        Checked against the model's metadata (:class:`ModelMismatchError` if it differs).
+    """
 
     no_contention = False
-    randomised = False
 
     def __init__(self, path, scenario: Scenario, threads: int = 1):
         try:
@@ -26,49 +62,51 @@ class OnnxPolicy:
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
         try:
-            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(str(path), opts,
+                                                providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types
             raise PolicyError(f"cannot load model {path}: {e}") from None
-        meta = self.session.get_modelmeta().custom_metadata_map
-        self.meta = dict(meta)
+        self.meta = dict(self.session.get_modelmeta().custom_metadata_map)
+        check_compatible(self.meta, scenario, Path(path).name)
         self.sc = scenario
-        check_model_metadata(self.meta, scenario, str(path))
-        self.kind = self.meta.get("knowledge", "success")
-        if self.kind not in KNOWLEDGE:
-            raise PolicyError(f"model {path}: unknown knowledge '{self.kind}'")
-        self.inputs = [i.name for i in self.session.get_inputs()]
-        self.name = self.meta.get("algo", "gca")
+        self.name = self.meta.get("policy", self.meta.get("algo", "gca"))
+        self.mapping = self.meta.get("mapping", "gca")
+        self.knowledge = self.meta.get("knowledge", "success")
+        if self.knowledge not in KNOWLEDGE:
+            raise ModelMismatchError(f"{Path(path).name}: unknown knowledge '{self.knowledge}'")
+        if self.mapping not in MAPPINGS and not self.mapping.startswith("fixed:"):
+            raise ModelMismatchError(f"{Path(path).name}: unknown mapping '{self.mapping}'")
+        self.use_aoi = "aoi" in {i.name for i in self.session.get_inputs()}
         self.info = {k: self.meta[k] for k in ("algo", "episodes", "seed") if k in self.meta}
+        self.scheduler = None
+        if self.mapping.startswith("fixed:"):  # td3_ctrl: a fixed scheduler, learned control
+            self.scheduler = make_scheduler(self.mapping.split(":", 1)[1], scenario)
+
+    @property
+    def randomised(self) -> bool:
+        return bool(self.scheduler is not None and self.scheduler.randomised)
 
     def reset(self, rngs):
-        pass
+        if self.scheduler is not None:
+            self.scheduler.reset(rngs)
 
-    def observe(self, D, delivered):
-        pass
+    def forward(self, obs):
+        """Raw graph outputs (a_com, a_ctrl) for an Observation."""
+        feeds = {k: np.asarray(getattr(obs, k), dtype=np.float32) for k in INPUTS}
+        if self.use_aoi:
+            feeds["aoi"] = np.asarray(obs.aoi, dtype=np.float32)
+        a_com, a_ctrl = self.session.run(["a_com", "a_ctrl"], feeds)
+        return a_com, a_ctrl
 
     def act(self, obs):
-        f32 = np.float32
-        feed = {
-            "x_hat": obs.x_hat.astype(f32), "P": obs.P.astype(f32),
-            "u_prev": obs.u_prev.astype(f32), "csi": obs.csi.astype(f32),
-        }
-        if "aoi" in self.inputs:
-            feed["aoi"] = obs.aoi.astype(f32)
-        a_com, a_ctrl = self.session.run(["a_com", "a_ctrl"], feed)
-        return decide(a_com, a_ctrl, obs.csi, self.sc, self.kind)
+        a_com, a_ctrl = self.forward(obs)
+        if self.scheduler is not None:
+            D = self.scheduler.schedule(obs)
+        else:
+            D = assign(self.sc, self.mapping, a_com, obs.csi, self.knowledge)
+        scheduled = D[:, self.sc.M:].any(axis=2)
+        return D, np.where(scheduled, a_ctrl.astype(np.float64), 0.0)
 
-
-def check_model_metadata(meta: dict, scenario: Scenario, where: str = "model") -> None:
-    """Refuse, in one line, a model whose scenario hash or sizes differ from ``scenario``."""
-    for key in ("K", "M", "N", "L"):
-        if key in meta and int(meta[key]) != getattr(scenario, key):
-            raise PolicyError(
-                f"{where} was trained for {key} = {meta[key]}, scenario '{scenario.name}' has "
-                f"{key} = {getattr(scenario, key)}"
-            )
-    h = meta.get("scenario_hash")
-    if h and h != scenario.content_hash():
-        raise PolicyError(
-            f"{where} was trained on scenario hash {h[:12]}…, '{scenario.name}' has "
-            f"{scenario.content_hash()[:12]}… (a different scenario)"
-        )
+    def observe(self, D, delivered):
+        if self.scheduler is not None:
+            self.scheduler.observe(D, delivered)

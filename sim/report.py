@@ -14,6 +14,7 @@ from .calibrate import BAD_BIAS, SCENARIO_SEED, STAY_HI, STAY_LO
 from .env import BatchedEnv, run_policy
 from .evaluate import evaluate_all, paired_ratio
 from .paper import TABLE2
+from .paths import MODELS
 
 
 def _f(v):
@@ -25,11 +26,22 @@ def _f(v):
 def benchmark_table(scenario, episodes: int, seed: int, out_dir: Path, command: str) -> dict:
     """Evaluate the benchmarks and the reference policies; write .md and .json."""
     rows = evaluate_all(scenario, episodes, seed)
+    model = MODELS / f"gca-{scenario.name}.onnx"
+    if model.exists():
+        from .evaluate import evaluate
+        from .onnx_policy import OnnxPolicy
+
+        pol = OnnxPolicy(model, scenario)
+        row = evaluate(scenario, "gca", episodes, seed, policy=pol)
+        row["policy"] = "gca"
+        row["episodes_trained"] = int(pol.meta.get("episodes", 0))
+        rows.append(row)
     by = {r["policy"]: r for r in rows}
     table = {scenario.name: {}}
     for r in rows:
         entry = {"J": r["J"], "J_se": r.get("J_se"), "J_true": r.get("J_true"),
-                 "parts": r.get("parts"), "episodes_trained": 0, "wall_s": 0.0}
+                 "parts": r.get("parts"), "episodes_trained": r.get("episodes_trained", 0),
+                 "wall_s": 0.0}
         if r["J"] is None:
             entry["converged"] = False
         if "info" in r and "loss_rates" in r["info"]:
@@ -74,6 +86,19 @@ def benchmark_table(scenario, episodes: int, seed: int, out_dir: Path, command: 
           "- " + ("The orders agree." if [s for _, s in ours] == [s for _, s in paper] else
                   "The orders differ; AoI-greedy is best in both. " + _order_note(ours, paper)),
           ]
+    if "gca" in by:
+        g = by["gca"]
+        L.append(f"- `gca` (`models/gca-{name}.onnx`, {g['episodes_trained']} training "
+                 f"episodes): J = {_f(g['J'])} ± {_f(g['J_se'])}, "
+                 f"{g['J'] / best['J']:.3f} × the best benchmark, closing "
+                 f"{100 * (best['J'] - g['J']) / (best['J'] - orc['J']):.1f} % of the gap to "
+                 "the floor.")
+        for ref in ("sa_aoi+sa_lqr", "voi+sa_lqr"):
+            q = paired_ratio(g, by[ref])
+            L.append(f"- `gca` against `{ref}` on the same episodes: ratio {q['ratio']:.3f}, "
+                     f"paired difference {_f(q['diff'])} ± {_f(q['diff_se'])} per slot.")
+        table[scenario.name]["gca"]["paired"] = {
+            ref: paired_ratio(g, by[ref]) for ref in ("sa_aoi+sa_lqr", "voi+sa_lqr")}
     (out_dir / f"benchmarks-{name}.md").write_text("\n".join(L) + "\n")
     return table
 

@@ -15,11 +15,11 @@ pytest.importorskip("onnxruntime")
 
 from sim.calibrate import load_loss_rates  # noqa: E402
 from sim.env import BatchedEnv, run_policy  # noqa: E402
+from sim.onnx_policy import ModelMismatchError, OnnxPolicy  # noqa: E402
 from sim.paths import scenario_path  # noqa: E402
 from training import embedding  # noqa: E402
 from training.algorithm import TD3  # noqa: E402
 from training.config import TrainConfig, improved  # noqa: E402
-from training.onnx_policy import ModelMismatchError, OnnxPolicy  # noqa: E402
 from training.policies import Actor, TwinCritic  # noqa: E402
 from training.train import ConfigMismatchError, Trainer, obs_tensors  # noqa: E402
 from wncs.matching import is_valid  # noqa: E402
@@ -211,7 +211,7 @@ def test_a_mismatched_scenario_is_refused(smoke_run):
 
 
 def test_onnx_policy_imports_no_torch():
-    code = "import sys, training.onnx_policy; sys.exit('torch' in sys.modules)"
+    code = "import sys, sim.onnx_policy; sys.exit('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 

@@ -17,7 +17,7 @@ import onnx
 import torch
 from torch import nn
 
-from .onnx_policy import ModelMismatchError, check_compatible
+from sim.onnx_policy import ModelMismatchError, check_compatible
 
 OPSET = 17
 __all__ = ["export_actor", "load_checked", "ModelMismatchError", "git_commit"]

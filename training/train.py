@@ -549,7 +549,7 @@ class Trainer:
                 "aoi": int(cfg.aoi), "control_output": self.actor.control_output,
                 "config": json.dumps(cfg.to_dict())}
         path = export_actor(self.actor, self.out / "actor.onnx", sc, meta)
-        from .onnx_policy import OnnxPolicy
+        from sim.onnx_policy import OnnxPolicy
 
         onnx_res = evaluate(OnnxPolicy(path, sc), sc, cfg.eval_episodes, cfg.eval_seed)
         report = {"policy": self.policy_name(), "scenario": sc.name,

@@ -20,10 +20,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from .channel import snr, success_probability
 from .lqr import SubsetGain, dlqr, modified_lqr
+from .mappings import KNOWLEDGE, decide, knowledge, priority_allocation, success_weights
 from .matching import DROP_BELOW, assign_batch, from_channels
 from .scenario import Scenario
+
+__all__ = ["KNOWLEDGE", "decide", "knowledge", "success_weights"]  # re-exported for callers
 
 SCHEDULERS = ("round_robin", "persistent", "aoi_greedy", "csi_greedy", "random")
 CONTROLLERS = ("lqr", "modified_lqr")
@@ -62,13 +64,6 @@ class Observation:
     u_prev: np.ndarray
     csi: np.ndarray
     aoi: np.ndarray
-
-
-def success_weights(scenario: Scenario, csi):
-    """κ(G) = 1 − ε(γ), the packet success probability of every (device, channel) pair."""
-    return success_probability(
-        snr(csi, scenario.p_max_dbm, scenario.noise_dbm), scenario.rate, scenario.blocklength
-    )
 
 
 # --------------------------------------------------------------------------- schedulers
@@ -191,19 +186,7 @@ class AoIGreedy(Scheduler):
     name = "aoi_greedy"
 
     def schedule(self, obs):
-        B, Dn, L = obs.csi.shape
-        # stable sort on −AoI keeps the lower device index first among ties
-        order = np.argsort(-obs.aoi, axis=1, kind="stable")[:, :L]
-        free = np.ones((B, L), dtype=bool)
-        D = np.zeros((B, Dn, L), dtype=bool)
-        rows = np.arange(B)
-        for i in range(L):
-            dev = order[:, i]
-            g = np.where(free, obs.csi[rows, dev], -np.inf)
-            ch = g.argmax(axis=1)  # first maximum: ties go to the lower l
-            D[rows, dev, ch] = True
-            free[rows, ch] = False
-        return D
+        return priority_allocation(obs.aoi, obs.csi)
 
 
 class CSIGreedy(Scheduler):
@@ -408,49 +391,3 @@ def _loss_rates_for(sched_name, loss_rates, sc):
     if E.shape != (sc.N,) or np.any((E < 0) | (E > 1)):
         raise PolicyError(f"loss rates for '{sched_name}' must be N = {sc.N} numbers in [0, 1]")
     return E
-
-
-# --------------------------------------------------------------------------- actor outputs
-
-KNOWLEDGE = ("success", "gain", "log-gain", "none")
-
-
-def knowledge(kind: str, scenario: Scenario, csi):
-    """κ(G) of the knowledge-assisted embedding, float64 (B, M+N, L).
-
-    ``success``: 1 − ε(γ) (default); ``gain``: the raw gain; ``log-gain``:
-    log10 g + 11 (positive for the shipped gain range); ``none``: ones.
-    """
-    csi = np.asarray(csi, dtype=np.float64)
-    if kind == "success":
-        return success_weights(scenario, csi)
-    if kind == "gain":
-        return csi
-    if kind == "log-gain":
-        return np.log10(csi) + 11.0
-    if kind == "none":
-        return np.ones_like(csi)
-    raise PolicyError(f"unknown knowledge '{kind}' (known: {', '.join(KNOWLEDGE)})")
-
-
-def decide(a_com, a_ctrl, csi, scenario: Scenario, kind: str = "success"):
-    """Turn an actor's outputs into an action: MBGM on a_com ⊙ κ(G), commands to scheduled
-    actuators only.
-
-    Parameters
-    ----------
-    a_com : ndarray (B, M+N, L)
-        Sigmoid scheduling weights.
-    a_ctrl : ndarray (B, N)
-        Commands in actuator units.
-
-    Returns
-    -------
-    D : ndarray (B, M+N, L) of bool
-    u : ndarray (B, N)
-        a_ctrl where the actuator is scheduled, else 0.
-    """
-    w = np.asarray(a_com, dtype=np.float64) * knowledge(kind, scenario, csi)
-    D = assign_batch(w, DROP_BELOW)
-    scheduled = D[:, scenario.M :].any(axis=2)
-    return D, np.where(scheduled, np.asarray(a_ctrl, dtype=np.float64), 0.0)
