@@ -238,12 +238,29 @@ def cmd_load(args) -> int:
                connect=args.connect if args.transport == "zenoh" else None)
     res.update({"transport": args.transport, "slot_ms": args.slot_ms, "policy": args.policy,
                 "scenario": args.scenario})
+    if args.out:
+        from .load import write_report
+
+        write_report(res, args.out, "python -m sim " + " ".join(
+            a for a in (argv_of_load(args)) if a))
     if args.json:
         print(json.dumps(res))
     else:
         print(f"capacity: {res['capacity']} plants at {args.slot_ms} ms slots over "
               f"{args.transport}")
     return 0
+
+
+def argv_of_load(args) -> list[str]:
+    """The load command line as run (for the report), without the machine-specific pid."""
+    out = ["load", f"--transport {args.transport}", f"--url {args.url}"]
+    if args.transport == "zenoh":
+        out.append(f"--connect {args.connect}")
+    out += [f"--scenario {args.scenario}", f"--policy {args.policy}", f"--slots {args.slots}",
+            f"--slot-ms {args.slot_ms}", f"--start {args.start}", f"--step {args.step}",
+            f"--max-plants {args.max_plants}", f"--workers {args.workers}",
+            "--service-pid PID", f"--out {args.out}"]
+    return out
 
 
 def cmd_demo(args) -> int:
@@ -323,6 +340,7 @@ def main(argv=None) -> int:
     ld.add_argument("--service-pid", type=int, default=None, help="to report the service CPU")
     ld.add_argument("--budget-s", type=float, default=300.0, help="stop ramping after this")
     ld.add_argument("--json", action="store_true")
+    ld.add_argument("--out", default=None, help="write the stages as .md and .json here")
     ld.set_defaults(fn=cmd_load)
     dm = sub.add_parser("demo", help="the service driven live over HTTP and zenoh")
     dm.add_argument("--scenario", default="L5-N5-M5")

@@ -261,3 +261,29 @@ def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_
         capacity = n
         n += step
     return {"capacity": capacity, "stages": stages}
+
+
+def write_report(res: dict, path: str, command: str) -> None:
+    """The stages of a ramp as a Markdown table (``path``) and JSON (``.json`` beside it)."""
+    import platform
+    from pathlib import Path
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    doc = {"command": command, **res}
+    p.with_suffix(".json").write_text(json.dumps(doc, indent=1) + "\n")
+    lines = [f"# Load test over {res['transport']}", "", f"Command: `{command}`", "",
+             f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}; "
+             f"service and load generator on the same machine, loopback. Policy "
+             f"`{res['policy']}`, scenario {res['scenario']}, {res['slot_ms']} ms slots.", "",
+             f"**Capacity: {res['capacity']} plants** (misses ≤ {100 * MISS_LIMIT:.1f} % and "
+             "p99 ≤ the slot).", "",
+             "| plants | steps | misses % | p50 ms | p99 ms | steps/s | client CPU s | "
+             "service CPU s | wall s | held |", "|" + "---:|" * 9 + "---|"]
+    for s in res["stages"]:
+        svc = "—" if s["service_cpu_s"] is None else f"{s['service_cpu_s']:.1f}"
+        lines.append(f"| {s['plants']} | {s['steps']} | {100 * s['miss_rate']:.2f} | "
+                     f"{s['p50_ms']:.2f} | {s['p99_ms']:.2f} | {s['steps_per_s']:.0f} | "
+                     f"{s['client_cpu_s']:.1f} | {svc} | {s['wall_s']:.1f} | "
+                     f"{'yes' if s['held'] else 'no'} |")
+    p.write_text("\n".join(lines) + "\n")
