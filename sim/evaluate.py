@@ -13,6 +13,7 @@ from wncs.scenario import Scenario
 
 from .calibrate import estimate_loss_rates, load_loss_rates
 from .env import EVAL, BatchedEnv, run_policy
+from .paths import MODELS
 
 MAX_BATCH = 100  # episodes run side by side in one batched environment
 
@@ -72,9 +73,21 @@ def evaluate(scenario: Scenario, policy_name: str, episodes: int = 100, seed: in
     return row
 
 
-def evaluate_all(scenario: Scenario, episodes: int = 100, seed: int = 0, names=None):
+def evaluate_all(scenario: Scenario, episodes: int = 100, seed: int = 0, names=None,
+                 with_model: bool = True):
+    """Every policy that needs no training, then ``gca`` when its model is shipped
+    (``models/gca-<scenario>.onnx``)."""
     loss_rates, _ = loss_rates_for(scenario)
-    return [evaluate(scenario, n, episodes, seed, loss_rates) for n in (names or policy_names())]
+    rows = [evaluate(scenario, n, episodes, seed, loss_rates) for n in (names or policy_names())]
+    model = MODELS / f"gca-{scenario.name}.onnx"
+    if with_model and model.exists():
+        from .onnx_policy import OnnxPolicy
+
+        pol = OnnxPolicy(model, scenario)
+        row = evaluate(scenario, "gca", episodes, seed, policy=pol)
+        row["episodes_trained"] = int(pol.meta.get("episodes", 0))
+        rows.append(row)
+    return rows
 
 
 def paired_ratio(a: dict, b: dict) -> dict:

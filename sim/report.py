@@ -14,7 +14,6 @@ from .calibrate import BAD_BIAS, SCENARIO_SEED, STAY_HI, STAY_LO
 from .env import BatchedEnv, run_policy
 from .evaluate import evaluate_all, paired_ratio
 from .paper import TABLE2
-from .paths import MODELS
 
 
 def _f(v):
@@ -26,16 +25,6 @@ def _f(v):
 def benchmark_table(scenario, episodes: int, seed: int, out_dir: Path, command: str) -> dict:
     """Evaluate the benchmarks and the reference policies; write .md and .json."""
     rows = evaluate_all(scenario, episodes, seed)
-    model = MODELS / f"gca-{scenario.name}.onnx"
-    if model.exists():
-        from .evaluate import evaluate
-        from .onnx_policy import OnnxPolicy
-
-        pol = OnnxPolicy(model, scenario)
-        row = evaluate(scenario, "gca", episodes, seed, policy=pol)
-        row["policy"] = "gca"
-        row["episodes_trained"] = int(pol.meta.get("episodes", 0))
-        rows.append(row)
     by = {r["policy"]: r for r in rows}
     table = {scenario.name: {}}
     for r in rows:
