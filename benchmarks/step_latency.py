@@ -40,8 +40,9 @@ from service.metrics import Metrics  # noqa: E402
 from service.runtime import GCAPolicy, ModelStore  # noqa: E402
 from service.schemas import PlantConfig, StepRequest  # noqa: E402
 from wncs import estimator  # noqa: E402
+from wncs.mappings import success_weights  # noqa: E402
 from wncs.matching import assign  # noqa: E402
-from wncs.policies import Observation, success_weights  # noqa: E402
+from wncs.policies import Observation  # noqa: E402
 from wncs.scenario import load  # noqa: E402
 
 HIDDEN = (300, 200, 100)

@@ -214,8 +214,10 @@ def test_summary_percentiles(sc, inproc_runs):
 
 
 def test_restart_mid_run_restores_state():
+    # paced at the 10 ms slot: the service's background state writer keeps up in real time
     p = _cli("run", "--spawn", str(_free_port()), "--policy", POLICY, "--slots", "60",
-             "--no-pacing", "--state-every", "10", "--restart-at", "35", "--json", timeout=120)
+             "--slot-ms", "10", "--state-every", "10", "--restart-at", "35", "--json",
+             timeout=120)
     assert p.returncode == 0, p.stderr
     rep = json.loads(p.stdout)
     assert len(rep["events"]) == 1

@@ -8,8 +8,8 @@ from fastapi.testclient import TestClient
 from service_helpers import ROOT, csi_rows, make_app, outcome, tiny_actor
 
 from service.runtime import FALLBACK_POLICY, ModelUnavailableError, OnnxActor, read_loss_rates
+from wncs.mappings import success_weights
 from wncs.matching import assign, split
-from wncs.policies import success_weights
 from wncs.scenario import load
 
 SC = load(ROOT / "scenarios/L5-N5-M5.json")

@@ -134,17 +134,3 @@ def assign(scenario: Scenario, mapping: str, a_com, csi, kind: str = "success", 
     if mapping == "round":
         return rounded_mapping(a_com, scenario.D)
     raise MappingError(f"unknown mapping '{mapping}' (known: {', '.join(MAPPINGS)})")
-
-
-def decide(a_com, a_ctrl, csi, scenario: Scenario, kind: str = "success", mapping: str = "gca"):
-    """An actor's outputs as an action: the assignment, and a_ctrl for the scheduled
-    actuators only (0 elsewhere).
-
-    Returns
-    -------
-    D : ndarray (B, M+N, L) of bool
-    u : ndarray (B, N)
-    """
-    D = assign(scenario, mapping, a_com, csi, kind)
-    scheduled = D[:, scenario.M :].any(axis=2)
-    return D, np.where(scheduled, np.asarray(a_ctrl, dtype=np.float64), 0.0)

@@ -21,11 +21,9 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from .lqr import SubsetGain, dlqr, modified_lqr
-from .mappings import KNOWLEDGE, decide, knowledge, priority_allocation, success_weights
+from .mappings import priority_allocation, success_weights
 from .matching import DROP_BELOW, assign_batch, from_channels
 from .scenario import Scenario
-
-__all__ = ["KNOWLEDGE", "decide", "knowledge", "success_weights"]  # re-exported for callers
 
 SCHEDULERS = ("round_robin", "persistent", "aoi_greedy", "csi_greedy", "random")
 CONTROLLERS = ("lqr", "modified_lqr")
