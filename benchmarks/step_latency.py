@@ -39,6 +39,7 @@ from service.controller import Plants  # noqa: E402
 from service.metrics import Metrics  # noqa: E402
 from service.runtime import GCAPolicy, ModelStore  # noqa: E402
 from service.schemas import PlantConfig, StepRequest  # noqa: E402
+from sim.transports import zenoh_config  # noqa: E402
 from wncs import estimator  # noqa: E402
 from wncs.mappings import success_weights  # noqa: E402
 from wncs.matching import assign  # noqa: E402
@@ -252,15 +253,20 @@ class LeanHTTP:
         return status, self.f.read(length)
 
 
+def next_body(s: int, rep, rng, sc) -> bytes:
+    """The /step body of slot s, carrying what the previous reply scheduled."""
+    meas, acks = outcome(rep, rng) if rep else ([], [])
+    return json.dumps({"slot": s, "csi": csi_draw(rng, sc).tolist(),
+                       "measurements": meas, "acks": acks}).encode()
+
+
 def http_sequential(port: int, n: int, sc) -> dict:
     c = LeanHTTP(port)
     rng = np.random.default_rng(1)
     lat = []
     rep = None
     for s in range(n + 200):
-        meas, acks = outcome(rep, rng) if rep else ([], [])
-        body = json.dumps({"slot": s, "csi": csi_draw(rng, sc).tolist(),
-                           "measurements": meas, "acks": acks}).encode()
+        body = next_body(s, rep, rng, sc)
         t0 = time.perf_counter_ns()
         status, reply = c.request(b"POST", b"/step", body)
         t1 = time.perf_counter_ns()
@@ -334,11 +340,7 @@ def zenoh_queryable(port: int, zport: int, n: int, sc) -> dict:
     if st != 200:
         raise RuntimeError(msg.decode())
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{zport}"]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(conf)
+    session = zenoh.open(zenoh_config(f"tcp/127.0.0.1:{zport}", mode="peer"))
     try:
         for _ in range(100):
             if list(session.get("wncs/none/step", payload=b"{}", timeout=1.0)):
@@ -348,9 +350,7 @@ def zenoh_queryable(port: int, zport: int, n: int, sc) -> dict:
         lat = []
         rep = None
         for s in range(n + 200):
-            meas, acks = outcome(rep, rng) if rep else ([], [])
-            body = json.dumps({"slot": s, "csi": csi_draw(rng, sc).tolist(),
-                               "measurements": meas, "acks": acks}).encode()
+            body = next_body(s, rep, rng, sc)
             t0 = time.perf_counter_ns()
             replies = list(session.get("wncs/z/step", payload=body, timeout=5.0))
             t1 = time.perf_counter_ns()

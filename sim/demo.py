@@ -10,20 +10,12 @@ prints J and the latency percentiles, and stops the service.
 
 from __future__ import annotations
 
-import socket
-
 from wncs.scenario import load
 
 from .harness import Harness, summary
 from .paths import MODELS, scenario_path
-from .service_proc import ServiceProcess
+from .service_proc import ServiceProcess, free_port
 from .transports import HttpTransport, ZenohTransport
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _drive(sc, transport, policy, slots, slot_ms, seed, zenoh=False):
@@ -42,11 +34,11 @@ def main(scenario: str = "L5-N5-M5", slots: int = 1000, slot_ms: float = 10.0,
          seed: int = 0) -> int:
     sc = load(scenario_path(scenario))
     model = MODELS / f"gca-{sc.name}.onnx"
-    zport = _free_port()
+    zport = free_port()
     print(f"starting the service (HTTP and zenoh on loopback); model {model.name}: "
           f"{'shipped' if model.exists() else 'not shipped, gca falls back to csi_greedy+lqr'}")
     rows = []
-    with ServiceProcess(_free_port(), ["--zenoh", "--listen", f"tcp/127.0.0.1:{zport}"]) as svc:
+    with ServiceProcess(free_port(), ["--zenoh", "--listen", f"tcp/127.0.0.1:{zport}"]) as svc:
         for label, policy, tr, z in (
             ("gca over HTTP", "gca", HttpTransport(svc.url), False),
             ("gca over zenoh", "gca",

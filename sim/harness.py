@@ -55,6 +55,26 @@ def parse_reply(reply: dict, slot: int, sc: Scenario):
         raise ReplyError(f"malformed reply ({type(e).__name__}: {e})") from None
 
 
+def play_slot(radio: PlantRadio, D, u):
+    """The radio's side of one slot: who gets through under D (B, M+N, L), the inputs the
+    actuators apply, and what each plant's devices report at the next slot.
+
+    Returns
+    -------
+    u_rx : ndarray (B, N)
+    measurements : list (B) of lists of {"sensor", "value"}
+    acks : list (B) of lists of actuator indices
+    """
+    M = radio.sc.M
+    delivered, _, y = radio.transmit(D)
+    acked = delivered[:, M:]
+    u_rx = np.where(acked, u, 0.0)
+    meas = [[{"sensor": int(m), "value": float(y[i, m])} for m in np.flatnonzero(row[:M])]
+            for i, row in enumerate(delivered)]
+    acks = [[int(n) for n in np.flatnonzero(row)] for row in acked]
+    return u_rx, meas, acks
+
+
 @dataclass
 class PlantRun:
     """Per-plant record of a run."""
@@ -131,9 +151,7 @@ class Harness:
                     runs[i].errors.append((s, f"{type(e).__name__}: {e}"))
                     D[i] = False
                     u[i] = 0.0
-            delivered, _, y = self.radio.transmit(D)
-            acked = delivered[:, sc.M:]
-            u_rx = np.where(acked, u, 0.0)
+            u_rx, meas, acks = play_slot(self.radio, D, u)
             x = self.radio.x
             tc = np.einsum("bi,ij,bj->b", x, sc.Q, x) + np.einsum("bi,ij,bj->b", u_rx, sc.R, u_rx)
             ctrl = np.einsum("bi,ij,bj->b", u_rx, sc.R, u_rx)
@@ -141,9 +159,6 @@ class Harness:
                 runs[i].true_cost.append(float(tc[i]))
                 runs[i].est_cost.append(float(j_est[i] + ctrl[i]))
                 runs[i].state_norm.append(float(np.linalg.norm(x[i])))
-                meas[i] = [{"sensor": int(m), "value": float(y[i, m])}
-                           for m in np.flatnonzero(delivered[i, : sc.M])]
-                acks[i] = [int(n) for n in np.flatnonzero(acked[i])]
             self.radio.advance(u_rx)
             if on_slot is not None:
                 on_slot(s, runs)

@@ -41,9 +41,8 @@ def _cpu_s(pid: int | None = None) -> float:
 
 async def _http_plant(host, port, pid, sc, seed, episode, slots, slot_s, t0, out, token,
                       phase=0.0):
-    from wncs.matching import from_channels
-
     from .env import EVAL, PlantRadio
+    from .harness import parse_reply, play_slot
 
     radio = PlantRadio(sc, 1)
     radio.reset(seed, [episode], EVAL)
@@ -81,30 +80,27 @@ async def _http_plant(host, port, pid, sc, seed, episode, slots, slot_s, t0, out
             await asyncio.sleep(wait)
         body = {"slot": s, "csi": radio.csi[0].tolist(), "measurements": meas, "acks": acks}
         ts = time.perf_counter()
+        D = np.zeros((1, sc.D, sc.L), dtype=bool)
+        u = np.zeros((1, sc.N))
         try:
             rep = await call("POST", f"/v1/plants/{pid}/step", body)
-        except Exception:
+        except Exception:  # the connection is unusable: a missed slot, then a new one
             errors += 1
+            writer.close()
             reader, writer = await asyncio.open_connection(host, port)
-            D = np.zeros((1, sc.D, sc.L), dtype=bool)
-            u = np.zeros((1, sc.N))
-        else:
+            rep = None
+        try:
+            if rep is None:
+                raise ValueError("no reply")
             dt = time.perf_counter() - ts
+            D[0], u[0], _ = parse_reply(rep, s, sc)
+        except ValueError:  # no reply, or one that does not fit the plant
+            D[0], u[0] = False, 0.0
+        else:
             lat.append(dt * 1e3)
             if dt > slot_s or not rep.get("deadline_met", True):
                 misses += 1
-            ch = [(-1 if c is None else c) for c in
-                  rep["sensor_channels"] + rep["actuator_channels"]]
-            D = from_channels(np.array(ch), sc.L)[None]
-            u = np.zeros((1, sc.N))
-            for c in rep["commands"]:
-                u[0, c["actuator"]] = c["u"]
-        delivered, _, y = radio.transmit(D)
-        acked = delivered[:, sc.M:]
-        u_rx = np.where(acked, u, 0.0)
-        meas = [{"sensor": int(m), "value": float(y[0, m])}
-                for m in np.flatnonzero(delivered[0, : sc.M])]
-        acks = [int(n) for n in np.flatnonzero(acked[0])]
+        u_rx, (meas,), (acks,) = play_slot(radio, D, u)
         radio.advance(u_rx)
     writer.close()
     return lat, misses, errors
@@ -112,9 +108,8 @@ async def _http_plant(host, port, pid, sc, seed, episode, slots, slot_s, t0, out
 
 def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0):
     """Plants of one worker over zenoh: every device on its own key, paced at the slot."""
-    from wncs.matching import from_channels
-
     from .env import EVAL, PlantRadio
+    from .harness import parse_reply, play_slot
     from .transports import ZenohTransport
 
     tr = ZenohTransport(connect, create_url=url)
@@ -145,24 +140,15 @@ def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0)
         for i, (_, pid) in enumerate(plant_ids):
             try:
                 rep = tr.receive(pid, s, max(0.0, start + slot_s - time.perf_counter()))
+                D[i], u[i], _ = parse_reply(rep, s, sc)
             except Exception:
                 misses += 1
+                D[i], u[i] = False, 0.0
                 continue
             lat.append((time.perf_counter() - sent[i]) * 1e3)
             if not rep.get("deadline_met", True):
                 misses += 1
-            ch = [(-1 if c is None else c) for c in
-                  rep["sensor_channels"] + rep["actuator_channels"]]
-            D[i] = from_channels(np.array(ch), sc.L)
-            for c in rep["commands"]:
-                u[i, c["actuator"]] = c["u"]
-        delivered, _, y = radio.transmit(D)
-        acked = delivered[:, sc.M:]
-        u_rx = np.where(acked, u, 0.0)
-        for i in range(n):
-            meas[i] = [{"sensor": int(m), "value": float(y[i, m])}
-                       for m in np.flatnonzero(delivered[i, : sc.M])]
-            acks[i] = [int(a) for a in np.flatnonzero(acked[i])]
+        u_rx, meas, acks = play_slot(radio, D, u)
         radio.advance(u_rx)
     tr.close()
     return lat, misses, errors

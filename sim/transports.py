@@ -88,10 +88,10 @@ class HttpTransport:
 class InprocTransport:
     """Calls the service's controller core directly (no network), for reference runs."""
 
-    def __init__(self, plants=None):
+    def __init__(self, service=None):
         from service.inproc import InprocService
 
-        self.svc = plants or InprocService()
+        self.svc = service or InprocService()
 
     def create(self, plant_id: str, spec: dict):
         return self.svc.create(plant_id, spec)
@@ -107,6 +107,18 @@ class InprocTransport:
 
     def close(self):
         pass
+
+
+def zenoh_config(connect: str | None, mode: str = "client"):
+    """A zenoh config that reaches ``connect`` only (multicast scouting off)."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode if connect else "peer"))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps([connect]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
 
 
 class ZenohTransport:
@@ -127,12 +139,7 @@ class ZenohTransport:
         import zenoh
 
         self.zenoh = zenoh
-        conf = zenoh.Config()
-        conf.insert_json5("mode", json.dumps("client" if connect else "peer"))
-        if connect:
-            conf.insert_json5("connect/endpoints", json.dumps([connect]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        self.session = zenoh.open(conf)
+        self.session = zenoh.open(zenoh_config(connect))
         self.http = HttpTransport(create_url) if create_url else None
         self.lockstep_timeout_s = lockstep_timeout_s
         self._plants = {}

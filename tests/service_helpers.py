@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import json
-import socket
 from pathlib import Path
 
 import numpy as np
 
 from service.app import create_app
 from service.config import PACKAGE_ROOT, Settings, get_settings
+from sim.service_proc import free_port  # noqa: F401 - shared with the service tests
 
 ROOT = PACKAGE_ROOT
 
@@ -39,12 +39,6 @@ def outcome(reply: dict, delivered=lambda kind, i: True, value=0.25):
         if ch is not None and delivered("actuator", n)
     ]
     return meas, acks
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def tiny_actor(path: Path, scenario, *, knowledge="success", scenario_hash=None,

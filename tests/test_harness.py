@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -17,7 +16,7 @@ from sim.env import BatchedEnv, run_policy
 from sim.faults import Faults
 from sim.harness import Harness, ReplyError, parse_reply, summary
 from sim.paths import default_scenario_path
-from sim.service_proc import ServiceProcess
+from sim.service_proc import ServiceProcess, free_port
 from sim.transports import HttpTransport, InprocTransport, ZenohTransport
 from wncs.policies import make_policy
 from wncs.scenario import load
@@ -29,12 +28,6 @@ SLOTS = 200
 @pytest.fixture(scope="module")
 def sc():
     return load(default_scenario_path())
-
-
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _harness_run(sc, transport, slots=SLOTS, faults=None, plants=1):
@@ -68,7 +61,7 @@ def test_inproc_equals_batched_environment(reference, inproc_runs):
 
 @pytest.fixture(scope="module")
 def service():
-    with ServiceProcess(_free_port()) as svc:
+    with ServiceProcess(free_port()) as svc:
         yield svc
 
 
@@ -81,8 +74,8 @@ def test_http_equals_inproc(sc, service, inproc_runs):
 
 @pytest.fixture(scope="module")
 def zenoh_service():
-    zport = _free_port()
-    with ServiceProcess(_free_port(), ["--zenoh", "--listen", f"tcp/127.0.0.1:{zport}"]) as svc:
+    zport = free_port()
+    with ServiceProcess(free_port(), ["--zenoh", "--listen", f"tcp/127.0.0.1:{zport}"]) as svc:
         yield svc, f"tcp/127.0.0.1:{zport}"
 
 
@@ -199,7 +192,7 @@ def test_garbage_service_reports_every_slot_and_exits_nonzero(sc):
 
 
 def test_service_down_exits_nonzero_without_traceback():
-    p = _cli("run", "--transport", "http", "--url", f"http://127.0.0.1:{_free_port()}",
+    p = _cli("run", "--transport", "http", "--url", f"http://127.0.0.1:{free_port()}",
              "--policy", POLICY, "--slots", "5", "--no-pacing")
     assert p.returncode == 1
     assert "cannot create the plants" in p.stderr
@@ -215,7 +208,7 @@ def test_summary_percentiles(sc, inproc_runs):
 
 def test_restart_mid_run_restores_state():
     # paced at the 10 ms slot: the service's background state writer keeps up in real time
-    p = _cli("run", "--spawn", str(_free_port()), "--policy", POLICY, "--slots", "60",
+    p = _cli("run", "--spawn", str(free_port()), "--policy", POLICY, "--slots", "60",
              "--slot-ms", "10", "--state-every", "10", "--restart-at", "35", "--json",
              timeout=120)
     assert p.returncode == 0, p.stderr

@@ -12,6 +12,8 @@ import zenoh
 from fastapi.testclient import TestClient
 from service_helpers import csi_rows, free_port, make_app, outcome
 
+from sim.transports import zenoh_config
+
 D, L, M, N = 10, 5, 5, 5
 
 
@@ -21,11 +23,7 @@ def front():
     app = make_app(policy="aoi_greedy+lqr",
                    zenoh={"enabled": True, "listen": [f"tcp/127.0.0.1:{port}"]})
     with TestClient(app) as client:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        session = zenoh.open(conf)
+        session = zenoh.open(zenoh_config(f"tcp/127.0.0.1:{port}", mode="peer"))
         try:
             _wait_connected(session)
             yield client, session
