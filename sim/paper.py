@@ -1,5 +1,7 @@
-"""The paper's published numbers (Pang et al., Table II at K = M = N = L = 5), for side-by-side
-tables. Values: (estimation Tr(QP), control uᵀRu, state x̂ᵀQx̂, overall J)."""
+"""The paper's published numbers (Pang et al., Tables II and III), for side-by-side
+tables. TABLE2 (K = M = N = L = 5): (estimation Tr(QP), control uᵀRu, state x̂ᵀQx̂, overall J)
+per row, None where the paper reports "not converge"; TABLE3: overall J per scale, in the
+order of SCALES."""
 
 TABLE2 = {
     "random+modified_lqr": (108.33, 1897136202, 6173988263, 8071124573),
@@ -24,4 +26,16 @@ TABLE2 = {
     "single_td3_thresh": (116.73, 58.77, 1880.19, 2055.68),
     "single_td3_prio": (66.99, 58.02, 1130.82, 1255.82),
     "gca": (52.21, 46.34, 760.10, 858.65),
+}
+
+# Table III: overall J at the seven scales (L, N, M), K = N; every DRL row there uses LayerNorm.
+SCALES = ("L4-N5-M6", "L5-N5-M5", "L8-N10-M12", "L10-N10-M10", "L12-N15-M18", "L15-N15-M15",
+          "L20-N20-M20")
+TABLE3 = {
+    "aoi_greedy+lqr": (1867237, 2519.92, 64589.39, 8975058, 641046.04, 27256173, 2422586.57),
+    "aoi_greedy+td3_ctrl": (9504.11, 1201.36, 3003.25, 5479.01, 5340.31, 10083.39, 36124.73),
+    "td3_prio+lqr": (26211.48, 1801.76, 2928.08, 24025.68, 19567.30, 20406.11, 114926.68),
+    "td3_prio+td3_ctrl": (15898.98, 1203.14, 4604.62, 25321.05, 43510.40, 31898.73, 122493.84),
+    "single_td3_prio": (9995.56, 1255.82, 3509.47, 19077.32, 55938.53, 33965.72, 96412.94),
+    "gca": (8973.17, 858.65, 2214.60, 3418.03, 5049.50, 6239.07, 26274.48),
 }

@@ -278,3 +278,55 @@ def test_divergence_stops_and_keeps_the_last_good_checkpoint(smoke_run, tmp_path
         tr.run(resume=True)
     assert "diverged" in capsys.readouterr().err
     assert torch.load(tmp_path / "checkpoint.pt", weights_only=False)["round"] == 2
+
+
+@pytest.mark.parametrize("prior", ["voi", "aoi"])
+def test_com_prior_starts_at_the_teachers_matching_and_exports(prior, tmp_path):
+    import onnxruntime as ort
+
+    from training.export import export_actor
+    from wncs.lqr import dlqr
+    from wncs.policies import ValueOfInformation
+
+    _, S = dlqr(SC.A, SC.B, SC.Q, SC.R, SC.beta)
+    voi = {"C": SC.C, "S": S, "V": SC.V, "B": SC.B, "A": SC.A, "R": SC.R}
+    actor = Actor(SC.K, SC.M, SC.N, SC.L, com=(SC.D, SC.L), control_output="gain",
+                  hidden=HID, use_aoi=True, voi=voi, com_prior=prior)
+    o = random_states(SC, 400, seed=3)
+    o.x_hat *= 0.3  # keep the value spread within the prior's [1e-6, 1] clip
+    with torch.no_grad():
+        a_com, _ = actor(**obs_tensors(o, True))
+    D = embedding.gca_assign(a_com.double().numpy(), embedding.kappa(SC, o.csi))
+    kap = embedding.kappa(SC, o.csi)
+    if prior == "voi":
+        teacher = ValueOfInformation(SC, S)
+        w = (teacher.values(o) + 1e-3)[:, :, None] * kap
+    else:
+        teacher = SuccessAwareAoI(SC)
+        w = (o.aoi + 1.0)[:, :, None] * kap
+    T = teacher.schedule(o)
+    # the teacher's matching weight is reached (equal-weight matchings differ only in ties)
+    np.testing.assert_allclose((w * D).sum(axis=(1, 2)), (w * T).sum(axis=(1, 2)), rtol=1e-5)
+    assert np.mean([np.array_equal(a, b) for a, b in zip(D, T, strict=True)]) > 0.2
+    path = export_actor(actor, tmp_path / "a.onnx", SC, {"algo": "gca", "mapping": "gca",
+                                                         "knowledge": "success"})
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    feeds = {k: np.asarray(getattr(o, k), dtype=np.float32)
+             for k in ("x_hat", "P", "u_prev", "csi", "aoi")}
+    np.testing.assert_allclose(sess.run(["a_com"], feeds)[0], a_com.numpy(), rtol=1e-5,
+                               atol=1e-6)
+    with pytest.raises(ValueError, match="needs the voi feature"):
+        Actor(SC.K, SC.M, SC.N, SC.L, com=(SC.D, SC.L), hidden=HID, com_prior="voi")
+
+
+def test_auto_teacher_is_the_better_heuristic_on_held_out_train_episodes(tmp_path):
+    from training.train import choose_teacher
+
+    lr = load_loss_rates(SC)
+    t, J = choose_teacher(SC, lr, seed=0, episodes=8)
+    assert set(J) == {"sa_aoi", "voi"} and J[t] == min(J.values())
+    assert choose_teacher(SC, lr, seed=0, episodes=8) == (t, J)
+    tr = Trainer(smoke_config(teacher="auto", com_prior=True, voi_feature=True, episodes=2,
+                              eval_every=0), tmp_path, progress=False)
+    assert tr.teacher in ("sa_aoi", "voi") and tr.actor.com_prior == \
+        {"voi": "voi", "sa_aoi": "aoi"}[tr.teacher]

@@ -96,11 +96,15 @@ class TrainConfig:
     bc_episodes: int = 0
     """Episodes played by the heuristic sa_aoi+sa_lqr at the start (counted in ``episodes``)."""
     teacher: str = "sa_aoi"
-    """Heuristic the actor is cloned from: sa_aoi (+sa_lqr) or voi (+sa_lqr, value of
-    information). The a_com target is the teacher's matching weight normalised by its
-    per-plant maximum, so that the embedding reproduces the teacher's matching."""
+    """Heuristic the actor is cloned from: sa_aoi (+sa_lqr), voi (+sa_lqr, value of
+    information) or auto (the one with the lower J on held-out TRAIN-purpose episodes).
+    The a_com target is the teacher's matching weight normalised by its per-plant maximum,
+    so that the embedding reproduces the teacher's matching."""
     voi_feature: bool = False
     """Add log value-of-information of every device (from x̂, P, in the graph) to the features."""
+    com_prior: bool = False
+    """gca: a_com = σ(logit(teacher weight) + scheduling branch), the branch starting at
+    zero — the actor starts at the teacher's matching and learns a correction of it."""
     bc_log: bool = False
     """Behaviour-cloning loss of a_com on log values (for teachers whose weights span decades)."""
     bc_pretrain_steps: int = 0
@@ -145,6 +149,8 @@ class TrainConfig:
                                      ("mapping", self.mapping, MAPPINGS)):
             if value not in allowed:
                 raise ValueError(f"{name} '{value}' unknown (choose from {', '.join(allowed)})")
+        if self.teacher not in ("sa_aoi", "voi", "auto"):
+            raise ValueError(f"teacher '{self.teacher}' unknown (sa_aoi, voi, auto)")
         if self.controller not in ("td3", "lqr", "modified_lqr"):
             raise ValueError(f"controller '{self.controller}' unknown (td3, lqr, modified_lqr)")
         if self.episodes < 1 or self.n_envs < 1:

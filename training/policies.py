@@ -146,12 +146,19 @@ class Actor(nn.Module):
         Base gain of ``residual``, ``gain`` and ``fixed``.
     g_scale : tensor (N, K)
         Bound of the gain correction of ``gain``.
+    com_prior : {None, "voi", "aoi"}
+        gca only: a_com = σ(logit(q) + h), q the teacher's matching weight per device
+        over its per-plant maximum — (v_d + 10⁻³)/max for the value-of-information
+        teacher (needs ``voi``), (AoI_d + 1)/max for sa_aoi (needs ``use_aoi``) —
+        broadcast over channels, clipped to [10⁻⁶, 1 − 10⁻⁶]; h is the scheduling
+        branch, whose output layer starts at zero, so the actor starts at the
+        teacher's matching and learns a correction of it.
     """
 
     def __init__(self, K, M, N, L, *, com, control_output="linear", cascade=True,
                  layernorm=True, hidden=(300, 200, 100), use_aoi=False, shared=False,
                  x_scale=1.0, p_scale=1.0, u_scale=1.0, u_max=100.0, F=None, g_scale=None,
-                 subset=None, radio=None, voi=None):
+                 subset=None, radio=None, voi=None, com_prior=None):
         super().__init__()
         self.K, self.M, self.N, self.L = K, M, N, L
         self.com = tuple(com) if com is not None else None
@@ -161,6 +168,14 @@ class Actor(nn.Module):
         self.shared = shared
         self.use_aoi = use_aoi
         self.features = Features(K, M, N, L, x_scale, p_scale, u_scale, use_aoi, radio, voi)
+        if com_prior not in (None, "voi", "aoi"):
+            raise ValueError(f"com_prior '{com_prior}' unknown (voi, aoi)")
+        if com_prior and (self.com is None or len(self.com) != 2 or shared):
+            raise ValueError("com_prior needs the gca scheduling branch (M+N, L)")
+        if (com_prior == "voi" and voi is None) or (com_prior == "aoi" and not use_aoi):
+            raise ValueError(f"com_prior '{com_prior}' needs the "
+                             f"{'voi feature' if com_prior == 'voi' else 'aoi input'}")
+        self.com_prior = com_prior
         # the cascade also passes a_com ⊙ κ̂ (the matching weights) when κ̂ is a feature
         self.cascade_kappa = bool(self.cascade and radio is not None and len(self.com) == 2)
         self.detach_cascade = False  # behaviour-cloning pretraining keeps the branches apart
@@ -192,6 +207,9 @@ class Actor(nn.Module):
                 (self.n_com if self.cascade_kappa else 0)
             self.ctrl_branch = mlp(n_in, hidden, n_ctrl, layernorm) if n_ctrl else None
             last = self.ctrl_branch[-1] if n_ctrl else None
+        if self.com_prior:  # the scheduling branch starts as a zero correction of the prior
+            nn.init.zeros_(self.com_branch[-1].weight)
+            nn.init.zeros_(self.com_branch[-1].bias)
         if last is not None and control_output in ("gain", "residual"):
             # start exactly at the base gain
             nn.init.zeros_(last.weight)
@@ -211,6 +229,8 @@ class Actor(nn.Module):
             h = self.ctrl_head(z) if self.ctrl_head is not None else None
         else:
             logits = self.com_branch(f) if self.com_branch is not None else None
+            if self.com_prior:
+                logits = logits + self.prior_logits(x_hat, P, aoi)
             h = None
             if self.ctrl_branch is not None:
                 g = f
@@ -227,6 +247,18 @@ class Actor(nn.Module):
         else:
             a_com = torch.sigmoid(logits).reshape((B,) + self.com)
         return a_com, self._control(h, x_hat)
+
+    def prior_logits(self, x_hat, P, aoi):
+        """logit of the teacher's normalised matching weight, (B, (M+N)·L)."""
+        B = x_hat.shape[0]
+        if self.com_prior == "voi":
+            x = torch.clamp(x_hat, -X_CLAMP, X_CLAMP)
+            w = self.features.voi_values(x, torch.clamp(P, -X_CLAMP, X_CLAMP)) + 1e-3
+        else:
+            w = torch.clamp(aoi, min=0.0) + 1.0
+        q = torch.clamp(w / torch.amax(w, dim=1, keepdim=True), 1e-6, 1.0 - 1e-6)
+        lg = torch.log(q) - torch.log1p(-q)
+        return lg[:, :, None].expand(B, self.M + self.N, self.L).reshape(B, -1)
 
     def _control(self, h, x_hat):
         co = self.control_output

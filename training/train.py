@@ -47,6 +47,8 @@ from .policies import Actor, TwinCritic, com_shape
 
 VAL_EPISODE0 = 1_000_000  # validation episode ids (TRAIN purpose), disjoint from training ids
 STATS_EPISODE0 = 2_000_000  # normalisation statistics episodes
+SELECTION_EPISODE0 = 3_000_000  # teacher choice and model selection between runs
+TEACHERS = ("sa_aoi", "voi")
 F32_CLAMP = 1e15
 
 
@@ -128,6 +130,14 @@ def evaluate(policy, sc, episodes: int, seed: int, purpose: int = EVAL, episode0
             "episodes": episodes, "seed": seed, "per_episode": c}
 
 
+def choose_teacher(sc, loss_rates: dict, seed: int, episodes: int = 100) -> tuple[str, dict]:
+    """The heuristic (sa_aoi or voi, each + sa_lqr) with the lower J on held-out
+    TRAIN-purpose episodes (ids from SELECTION_EPISODE0) — never the EVAL seeds."""
+    J = {t: evaluate(make_policy(f"{t}+sa_lqr", sc, loss_rates), sc, episodes, seed, TRAIN,
+                     SELECTION_EPISODE0)["J"] for t in TEACHERS}
+    return min(J, key=J.get), J
+
+
 def paired(a: np.ndarray, b: np.ndarray) -> dict:
     d = a - b
     return {"mean": float(d.mean()), "se": float(d.std(ddof=1) / math.sqrt(len(d))),
@@ -154,8 +164,13 @@ class Trainer:
             sol = modified_lqr(A, B, Q, R, beta, self.loss_rates[sched_for_rates])
             if sol.converged:
                 F_base, S_base = sol.F, sol.S
+        self.teacher, self.teacher_choice = cfg.teacher, None
         if self.loss_rates and "sa_aoi" in self.loss_rates:
-            self.heuristic = make_policy(f"{cfg.teacher}+sa_lqr", sc, self.loss_rates)
+            if cfg.teacher == "auto":
+                self.teacher, self.teacher_choice = choose_teacher(sc, self.loss_rates, cfg.seed)
+            self.heuristic = make_policy(f"{self.teacher}+sa_lqr", sc, self.loss_rates)
+        elif cfg.teacher == "auto":
+            self.teacher = "sa_aoi"
         self.subset_gain = SubsetGain(A, B, R, S_base, beta)
         if cfg.algo == "td3_prio" and cfg.controller != "td3":
             F_base = F_lqr
@@ -181,7 +196,9 @@ class Trainer:
                            radio=(10.0 ** ((sc.p_max_dbm - sc.noise_dbm) / 10.0), sc.rate,
                                   sc.blocklength) if cfg.kappa_feature else None,
                            voi={"C": sc.C, "S": S_base, "V": sc.V, "B": B, "A": A, "R": R}
-                           if cfg.voi_feature else None)
+                           if cfg.voi_feature else None,
+                           com_prior={"voi": "voi", "sa_aoi": "aoi"}[self.teacher]
+                           if cfg.com_prior and cfg.algo == "gca" else None)
         self.reward_mult = (cfg.reward_scale * (1 - beta) / st["c_ref"]) if cfg.scale_reward \
             else 1.0
         baseline = None
@@ -285,8 +302,10 @@ class Trainer:
 
     def _bc_com(self, obs):
         """The teacher's matching weight per device over its per-plant maximum (B, M+N)."""
-        if self.cfg.teacher == "voi" and self.heuristic is not None:
+        if self.teacher == "voi" and self.heuristic is not None:
             v = self.heuristic.scheduler.values(obs)
+            if self.cfg.com_prior:  # the teacher's own weight, as the prior computes it
+                v = v + 1e-3
             return v / np.maximum(v.max(axis=1, keepdims=True), 1e-300)
         return embedding.sa_aoi_target(obs.aoi)
 
@@ -444,6 +463,9 @@ class Trainer:
             self.restore(ck)
             log(f"resumed from {ck} at episode {self.round * cfg.n_envs}")
         rounds = math.ceil(cfg.episodes / cfg.n_envs)
+        if self.teacher_choice:
+            log(f"teacher {self.teacher} (held-out TRAIN episodes: " + ", ".join(
+                f"{t}+sa_lqr J {v:.2f}" for t, v in self.teacher_choice.items()) + ")")
         log(f"stats {json.dumps({k: round(v, 4) for k, v in self.stats.items()})}; "
             f"reward multiplier {self.reward_mult:.3g}")
         bar = tqdm(total=rounds * cfg.n_envs, initial=self.round * cfg.n_envs, unit="ep",
@@ -547,6 +569,7 @@ class Trainer:
                 "episodes": self.round * cfg.n_envs,
                 "eval_J": f"{res['J']:.6g}", "eval_J_se": f"{res['J_se']:.4g}",
                 "aoi": int(cfg.aoi), "control_output": self.actor.control_output,
+                "wall_s": f"{wall_s:.1f}", "teacher": self.teacher if self.heuristic else "",
                 "config": json.dumps(cfg.to_dict())}
         path = export_actor(self.actor, self.out / "actor.onnx", sc, meta)
         from sim.onnx_policy import OnnxPolicy
@@ -557,9 +580,11 @@ class Trainer:
                   **{k: v for k, v in res.items() if k != "per_episode"},
                   "onnx_J": onnx_res["J"], "onnx_J_se": onnx_res["J_se"],
                   "updates": self.td3.n_updates, "timing": self.timing,
+                  "teacher": self.teacher if self.heuristic else None,
+                  "teacher_choice": self.teacher_choice,
                   "best_val": None if self.best is None else
                   {"J": self.best[0], "episode": self.best[2]}}
-        refs = {"sa_aoi+sa_lqr"} | ({f"{cfg.teacher}+sa_lqr"} if self.heuristic else set())
+        refs = {"sa_aoi+sa_lqr"} | ({f"{self.teacher}+sa_lqr"} if self.heuristic else set())
         for name in sorted(refs) if self.loss_rates else []:
             h = evaluate(make_policy(name, sc, self.loss_rates), sc, cfg.eval_episodes,
                          cfg.eval_seed)
@@ -599,7 +624,9 @@ def parse_args(argv=None):
                    help="paper: Table I, paper state, direct control; improved: this project's "
                         "(AoI state, gain residual, reward scaling, BC warm start)")
     p.add_argument("--resume", action="store_true")
-    p.add_argument("--no-layernorm", action="store_true")
+    p.add_argument("--layernorm", action=argparse.BooleanOptionalAction, default=None,
+                   help="LayerNorm after every hidden layer (default: on, off for the paper "
+                        "preset's td3_ctrl)")
     p.add_argument("--no-partial-gradient", action="store_true")
     p.add_argument("--no-cascade", action="store_true")
     p.add_argument("--knowledge", choices=list(embedding.KNOWLEDGE))
@@ -613,10 +640,14 @@ def parse_args(argv=None):
     p.add_argument("--batch-size", type=int)
     p.add_argument("--bc-episodes", type=int)
     p.add_argument("--bc-weight", type=float)
-    p.add_argument("--teacher", choices=["sa_aoi", "voi"])
+    p.add_argument("--teacher", choices=["sa_aoi", "voi", "auto"],
+                   help="heuristic to warm-start from; auto: the better one on held-out "
+                        "TRAIN-purpose episodes")
     p.add_argument("--bc-pretrain-steps", type=int)
     p.add_argument("--voi-feature", action=argparse.BooleanOptionalAction, default=None)
     p.add_argument("--bc-log", action=argparse.BooleanOptionalAction, default=None)
+    p.add_argument("--com-prior", action=argparse.BooleanOptionalAction, default=None,
+                   help="gca: the scheduling branch corrects the teacher's matching weights")
     p.add_argument("--actor-lr", type=float)
     p.add_argument("--q-weight", type=float)
     p.add_argument("--eval-every", type=int)
@@ -634,15 +665,16 @@ def config_from_args(a) -> TrainConfig:
                        bc_weight=0.0)
     kw = {"scenario": a.scenario, "algo": a.algo, "episodes": a.episodes, "seed": a.seed,
           "threads": a.threads}
-    if a.no_layernorm:
-        kw["layernorm"] = False
+    if a.layernorm is not None:
+        kw["layernorm"] = a.layernorm
     if a.no_partial_gradient:
         kw["partial_gradient"] = False
     if a.no_cascade:
         kw["cascade"] = False
     for name in ("knowledge", "aoi", "control_output", "scheduler", "controller", "mapping",
                  "n_envs", "updates_per_step", "batch_size", "bc_episodes", "bc_weight",
-                 "teacher", "voi_feature", "bc_log", "actor_lr", "q_weight", "bc_pretrain_steps",
+                 "teacher", "voi_feature", "bc_log", "com_prior", "actor_lr", "q_weight",
+                 "bc_pretrain_steps",
                  "eval_every", "checkpoint_every", "learning_starts"):
         v = getattr(a, name)
         if v is not None:
