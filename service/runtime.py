@@ -24,6 +24,7 @@ import numpy as np
 
 from wncs.mappings import KNOWLEDGE, knowledge
 from wncs.matching import DROP_BELOW, assign
+from wncs.modelmeta import ModelMismatchError, check_model_metadata
 from wncs.policies import Observation, make_policy
 from wncs.scenario import Scenario
 
@@ -139,13 +140,10 @@ class OnnxActor:
                         f"'{sc.name}' needs [B, {', '.join(map(str, want[name]))}]")
             if len(dims) != len(want[name]):
                 raise ModelUnavailableError("mismatched", f"model {name} has rank {len(arg.shape)}")
-        h = self.metadata.get("scenario_hash")
-        if h is None:
-            raise ModelUnavailableError("mismatched", "model metadata has no 'scenario_hash'")
-        if h != sc.content_hash():
-            raise ModelUnavailableError(
-                "mismatched", f"model was trained for scenario hash {h[:12]}…, plant scenario "
-                f"'{sc.name}' has {sc.content_hash()[:12]}…")
+        try:
+            check_model_metadata(self.metadata, sc, self.path.name)
+        except ModelMismatchError as e:
+            raise ModelUnavailableError("mismatched", str(e)) from None
         mapping = self.metadata.get("mapping", "gca")
         if mapping != "gca":
             raise ModelUnavailableError(

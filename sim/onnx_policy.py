@@ -14,30 +14,17 @@ from pathlib import Path
 import numpy as np
 
 from wncs.mappings import KNOWLEDGE, MAPPINGS, assign
+from wncs.modelmeta import ModelMismatchError, check_model_metadata
 from wncs.policies import PolicyError, make_scheduler
 from wncs.scenario import Scenario
 
 INPUTS = ("x_hat", "P", "u_prev", "csi")
 
 
-class ModelMismatchError(PolicyError):
-    """The model was trained for another scenario (content hash or sizes differ)."""
+# The check lives in wncs (shared with the service); these names stay for callers.
+check_compatible = check_model_metadata
 
-
-def check_compatible(meta: dict, scenario: Scenario, path="model") -> None:
-    """Refuse, in one line, a model whose sizes or scenario hash differ from the scenario's."""
-    for key in ("K", "M", "N", "L"):
-        want = getattr(scenario, key)
-        have = meta.get(key)
-        if have is None or int(have) != want:
-            raise ModelMismatchError(
-                f"{path}: model has {key} = {have}, scenario '{scenario.name}' has "
-                f"{key} = {want}; train a model for this scenario")
-    h = scenario.content_hash()
-    if meta.get("scenario_hash") != h:
-        raise ModelMismatchError(
-            f"{path}: model was trained on scenario '{meta.get('scenario')}' (hash "
-            f"{str(meta.get('scenario_hash'))[:12]}), not on '{scenario.name}' (hash {h[:12]})")
+__all__ = ["OnnxPolicy", "ModelMismatchError", "check_compatible"]
 
 
 class OnnxPolicy:
@@ -67,7 +54,7 @@ class OnnxPolicy:
         except Exception as e:  # onnxruntime raises its own exception types
             raise PolicyError(f"cannot load model {path}: {e}") from None
         self.meta = dict(self.session.get_modelmeta().custom_metadata_map)
-        check_compatible(self.meta, scenario, Path(path).name)
+        check_model_metadata(self.meta, scenario, Path(path).name)
         self.sc = scenario
         self.name = self.meta.get("policy", self.meta.get("algo", "gca"))
         self.mapping = self.meta.get("mapping", "gca")

@@ -84,10 +84,11 @@ def tiny_actor(path: Path, scenario, *, knowledge="success", scenario_hash=None,
     model.ir_version = 9
     meta = {"knowledge": knowledge,
             "scenario_hash": scenario.content_hash() if scenario_hash is None else scenario_hash,
-            "scenario": scenario.name, "mapping": mapping}
+            "scenario": scenario.name, "mapping": mapping,
+            "K": sc.K, "M": sc.M, "N": sc.N, "L": sc.L}  # as training.export writes them
     for k, v in meta.items():
         p = model.metadata_props.add()
-        p.key, p.value = k, v
+        p.key, p.value = k, str(v)
     onnx.checker.check_model(model)
     Path(path).write_bytes(model.SerializeToString())
     return logit, F
