@@ -195,7 +195,7 @@ def _run(args, sc, faults, svc) -> int:
         return 1
     runs = h.run(args.slots)
     tr.close()
-    rep = summary(runs, args.slots)
+    rep = summary(runs, args.slots, h.dropped, h.dropped_note)
     rep.update({"transport": args.transport, "policy": args.policy, "scenario": sc.name,
                 "seed": args.seed, "slot_ms": args.slot_ms, "faults": faults.counts,
                 "events": h.events})
@@ -215,6 +215,11 @@ def _run(args, sc, faults, svc) -> int:
                   f"p99 {lat['p99']:.3f}  max {lat['max']:.3f}")
         print(f"  deadline misses {rep['deadline_misses']}, missed slots {rep['missed_slots']}, "
               f"fallback replies {rep['fallbacks']}")
+        if rep["dropped"] is None:
+            print(f"  dropped by the service: not known, {rep['dropped_note']}")
+        else:
+            why = ", ".join(f"{k} {v}" for k, v in rep["dropped_by_reason"].items())
+            print(f"  dropped by the service {rep['dropped']}" + (f" ({why})" if why else ""))
         if faults.active:
             print("  faults injected: " + ", ".join(f"{k} {v}" for k, v in
                                                     faults.counts.items()))

@@ -27,7 +27,7 @@ def _drive(sc, transport, policy, slots, slot_ms, seed, zenoh=False):
         transport.create(h.ids[0], spec)
     runs = h.run(slots)
     transport.close()
-    return summary(runs, slots)
+    return summary(runs, slots, h.dropped, h.dropped_note)
 
 
 def main(scenario: str = "L5-N5-M5", slots: int = 1000, slot_ms: float = 10.0,

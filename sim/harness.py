@@ -7,6 +7,10 @@ assigned devices transmit, success drawn from ε on the assigned channel;
 actuators apply the commands that decoded. A reply that does not come (service
 down, timeout, garbage) counts as a missed slot: nobody transmits and the
 actuators apply nothing. Transports live in :mod:`sim.transports`.
+
+What the service itself dropped (late, duplicate, malformed input; refused steps) is read
+from its counters at the start and the end of the run (and before a restart), never
+inferred from missed slots; where they cannot be read the report says why.
 """
 
 from __future__ import annotations
@@ -107,6 +111,28 @@ class Harness:
         self.restart_at: int | None = None
         self.events: list[str] = []
         self.ids = [f"plant{i}" for i in range(n_plants)]
+        self.dropped: dict[str, int] | None = None  # the service's drops in this run, by reason
+        self.dropped_note: str | None = None  # why ``dropped`` is None
+
+    def _drops_now(self) -> dict[str, int] | None:
+        """The service's drop counters of this run's plants, or None (the reason noted)."""
+        try:
+            return self.transport.drops(self.ids)
+        except Exception as e:  # the counters are a report: never a reason to fail the run
+            self.dropped_note = (f"the service's counters could not be read "
+                                 f"({type(e).__name__}: {e})")
+            return None
+
+    def _increase(self, counted: dict, base: dict) -> dict | None:
+        """``counted`` plus the counters' increase since ``base``, or None (the reason noted)."""
+        now = self._drops_now()
+        if now is None:
+            return None
+        if any(now.get(k, 0) < n for k, n in base.items()):
+            self.dropped_note = ("the service's counters went back during the run "
+                                 "(the service restarted)")
+            return None
+        return _add_drops(counted, now, base)
 
     def run(self, slots: int, on_slot=None) -> list[PlantRun]:
         sc = self.sc
@@ -114,11 +140,18 @@ class Harness:
         runs = [PlantRun(pid) for pid in self.ids]
         meas = [[] for _ in range(self.n)]
         acks = [[] for _ in range(self.n)]
+        self.dropped, self.dropped_note = None, None
+        # counters are per process and cumulative: count this run's increase only
+        base = self._drops_now()
+        counted = None if base is None else {}
         t_start = time.perf_counter()
         deadline_s = self.slot_ms / 1e3
         for s in range(slots):
             if self.restart_at is not None and s == self.restart_at and self.service:
+                if counted is not None:
+                    counted = self._increase(counted, base)
                 self._restart(s)
+                base = {}  # the new process counts from zero
             if self.pacing:
                 wait = t_start + s * deadline_s - time.perf_counter()
                 if wait > 0:
@@ -162,6 +195,8 @@ class Harness:
             self.radio.advance(u_rx)
             if on_slot is not None:
                 on_slot(s, runs)
+        if counted is not None:
+            self.dropped = self._increase(counted, base)
         return runs
 
 
@@ -181,8 +216,21 @@ class Harness:
                            f"restored {', '.join(restored)}")
 
 
-def summary(runs: list[PlantRun], slots: int) -> dict:
-    """The report of SPEC §6: J_true, J_est, latency percentiles, misses, drops."""
+def _add_drops(total: dict, now: dict, base: dict) -> dict:
+    """``total`` plus the increase from ``base`` to ``now``, reasons with none left out."""
+    out = dict(total)
+    for reason, n in now.items():
+        out[reason] = out.get(reason, 0) + n - base.get(reason, 0)
+    return {k: v for k, v in out.items() if v}
+
+
+def summary(runs: list[PlantRun], slots: int, dropped: dict | None = None,
+            dropped_note: str | None = None) -> dict:
+    """The report of SPEC §6: J_true, J_est, latency percentiles, misses, drops.
+
+    ``dropped`` is :attr:`Harness.dropped` (the service's drops by reason); None reports
+    ``dropped: null`` with ``dropped_note`` saying why.
+    """
     lat = np.concatenate([np.asarray(r.latency_ms) for r in runs]) if runs else np.array([])
     tc = np.array([np.mean(r.true_cost) for r in runs])
     ec = np.array([np.nanmean(r.est_cost) if np.isfinite(r.est_cost).any() else np.nan
@@ -200,6 +248,9 @@ def summary(runs: list[PlantRun], slots: int) -> dict:
         "deadline_misses": int(sum(r.deadline_misses for r in runs)),
         "missed_slots": int(sum(r.missed for r in runs)),
         "fallbacks": int(sum(r.fallbacks for r in runs)),
-        "dropped": int(sum(r.missed for r in runs)),
+        "dropped": None if dropped is None else int(sum(dropped.values())),
+        "dropped_by_reason": None if dropped is None else dict(sorted(dropped.items())),
+        "dropped_note": None if dropped is not None else (
+            dropped_note or "the service's counters were not read"),
         "errors": [f"{r.plant_id} slot {s}: {m}" for r in runs for s, m in r.errors[:5]],
     }

@@ -1,8 +1,9 @@
 """Ways to reach the edge controller: in-process, HTTP (lean keep-alive client), zenoh.
 
 Every transport has ``create(plant_id, spec)`` (PUT /v1/plants/{id}), ``step(plant_id,
-body, deadline_s) -> reply dict`` and ``close()``. A failure raises; the harness
-counts it as a missed slot.
+body, deadline_s) -> reply dict``, ``drops(plant_ids)`` (what the service dropped, from
+its Prometheus counters) and ``close()``. A failure raises; the harness counts a
+failed step as a missed slot.
 """
 
 from __future__ import annotations
@@ -16,6 +17,38 @@ from urllib.parse import urlparse
 
 class TransportError(RuntimeError):
     """The service did not answer, or answered with an error status."""
+
+
+# The service's per-plant counters of dropped input, by the reason reported for them.
+REQUEST_DROPS = {"wncs_conflicts_total": "conflict",  # 409: an older slot, another body
+                 "wncs_rejected_total": "rejected"}  # 422: a body that does not fit
+ZENOH_DROPS = "wncs_zenoh_dropped_total"  # label reason: late, duplicate, malformed, ...
+
+
+def parse_drops(text: str, plant_ids, requests: bool = True) -> dict[str, int]:
+    """Dropped input of ``plant_ids`` by reason, from a Prometheus text exposition.
+
+    zenoh drops count under their own ``reason`` label; with ``requests`` the refused
+    step requests too (``conflict``, ``rejected``). A zenoh front that steps a plant
+    and sees it refused counts the message as ``malformed`` itself, so a zenoh run
+    leaves ``requests`` off rather than count that message twice.
+    """
+    from prometheus_client.parser import text_string_to_metric_families
+
+    plants = set(plant_ids)
+    out: dict[str, int] = {}
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if sample.labels.get("plant") not in plants:
+                continue
+            if sample.name == ZENOH_DROPS:
+                reason = sample.labels.get("reason", "?")
+            elif requests and sample.name in REQUEST_DROPS:
+                reason = REQUEST_DROPS[sample.name]
+            else:
+                continue
+            out[reason] = out.get(reason, 0) + int(sample.value)
+    return out
 
 
 def _same_again(first: dict, again: dict) -> None:
@@ -67,6 +100,24 @@ class HttpTransport:
             raise TransportError(f"{method} {path}: HTTP {r.status}: {detail}")
         return payload
 
+    def metrics_text(self) -> str:
+        """``GET /metrics`` (Prometheus text), on its own short-lived connection."""
+        c = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout_s)
+        try:
+            c.request("GET", "/metrics", headers={"Accept": "text/plain"})
+            r = c.getresponse()
+            raw = r.read()
+        except (OSError, http.client.HTTPException) as e:
+            raise TransportError(f"GET /metrics: {type(e).__name__}: {e}") from None
+        finally:
+            c.close()
+        if r.status != 200:
+            raise TransportError(f"GET /metrics: HTTP {r.status}")
+        return raw.decode("utf-8", "replace")
+
+    def drops(self, plant_ids) -> dict[str, int]:
+        return parse_drops(self.metrics_text(), plant_ids)
+
     def create(self, plant_id: str, spec: dict):
         return self.request("PUT", f"/v1/plants/{plant_id}", spec)
 
@@ -104,6 +155,12 @@ class InprocTransport:
 
     def state(self, plant_id: str) -> dict:
         return self.svc.state(plant_id)
+
+    def drops(self, plant_ids) -> dict[str, int]:
+        """The in-process controllers' refusals (no network, so nothing late in transit)."""
+        from prometheus_client import generate_latest
+
+        return parse_drops(generate_latest(self.svc.metrics.registry).decode(), plant_ids)
 
     def close(self):
         pass
@@ -154,6 +211,11 @@ class ZenohTransport:
         if self.http is None:
             raise TransportError("plant state needs the service's HTTP address")
         return self.http.state(plant_id)
+
+    def drops(self, plant_ids) -> dict[str, int]:
+        if self.http is None:
+            raise TransportError("no service HTTP address to read /metrics from")
+        return parse_drops(self.http.metrics_text(), plant_ids, requests=False)
 
     def _open(self, plant_id, N, M):
         z = self.session

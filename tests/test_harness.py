@@ -11,13 +11,14 @@ from http.server import BaseHTTPRequestHandler, HTTPServer
 import numpy as np
 import pytest
 
+from service.errors import SlotConflictError
 from sim.calibrate import load_loss_rates
 from sim.env import BatchedEnv, run_policy
 from sim.faults import Faults
 from sim.harness import Harness, ReplyError, parse_reply, summary
 from sim.paths import default_scenario_path
 from sim.service_proc import ServiceProcess, free_port
-from sim.transports import HttpTransport, InprocTransport, ZenohTransport
+from sim.transports import HttpTransport, InprocTransport, ZenohTransport, parse_drops
 from wncs.policies import make_policy
 from wncs.scenario import load
 
@@ -30,13 +31,18 @@ def sc():
     return load(default_scenario_path())
 
 
-def _harness_run(sc, transport, slots=SLOTS, faults=None, plants=1):
+def _harness(sc, transport, slots=SLOTS, faults=None, plants=1):
+    """(runs, report) of one lock-step run."""
     h = Harness(sc, transport, n_plants=plants, seed=0, pacing=False, faults=faults)
     for pid in h.ids:
         transport.create(pid, {"scenario": sc.name, "policy": POLICY, "seed": 0})
     runs = h.run(slots)
     transport.close()
-    return runs
+    return runs, summary(runs, slots, h.dropped, h.dropped_note)
+
+
+def _harness_run(sc, transport, slots=SLOTS, faults=None, plants=1):
+    return _harness(sc, transport, slots, faults, plants)[0]
 
 
 @pytest.fixture(scope="module")
@@ -66,8 +72,9 @@ def service():
 
 
 def test_http_equals_inproc(sc, service, inproc_runs):
-    runs = _harness_run(sc, HttpTransport(service.url))
+    runs, rep = _harness(sc, HttpTransport(service.url))
     assert runs[0].missed == 0
+    assert rep["dropped"] == 0 and rep["dropped_by_reason"] == {} and rep["missed_slots"] == 0
     assert runs[0].true_cost == inproc_runs[0].true_cost
     assert runs[0].est_cost == inproc_runs[0].est_cost
 
@@ -85,19 +92,20 @@ def _zenoh_run(sc, svc, endpoint, slots=SLOTS, faults=None):
     tr.create("plant0", {"scenario": sc.name, "policy": POLICY, "seed": 0}, sc.M, sc.N)
     runs = h.run(slots)
     tr.close()
-    return runs
+    return runs, summary(runs, slots, h.dropped, h.dropped_note)
 
 
 def test_zenoh_equals_inproc(sc, zenoh_service, inproc_runs):
-    runs = _zenoh_run(sc, *zenoh_service)
+    runs, rep = _zenoh_run(sc, *zenoh_service)
     assert runs[0].missed == 0, runs[0].errors[:3]
+    assert rep["dropped"] == 0, rep["dropped_by_reason"]
     assert runs[0].true_cost == inproc_runs[0].true_cost
     assert runs[0].est_cost == inproc_runs[0].est_cost
 
 
 def test_zenoh_duplicates_and_late_messages_never_hang(sc, zenoh_service):
     faults = Faults(duplicate=0.3, reorder=0.3, seed=1)
-    runs = _zenoh_run(sc, *zenoh_service, slots=60, faults=faults)
+    runs, rep = _zenoh_run(sc, *zenoh_service, slots=60, faults=faults)
     assert faults.counts["duplicated"] > 0 and faults.counts["reordered"] > 0
     assert len(runs[0].true_cost) == 60 and runs[0].missed == 0
     svc, _ = zenoh_service
@@ -112,6 +120,52 @@ def test_zenoh_duplicates_and_late_messages_never_hang(sc, zenoh_service):
             reason = line.split('reason="')[1].split('"')[0]
             dropped[reason] = float(line.rsplit(" ", 1)[1])
     assert dropped.get("duplicate", 0) > 0 and dropped.get("late", 0) > 0, dropped
+    # the report counts this run's drops (the service's counters only grow), not missed slots
+    by = rep["dropped_by_reason"]
+    assert by["duplicate"] > 0 and by["late"] > 0 and rep["missed_slots"] == 0
+    assert rep["dropped"] == sum(by.values()) and all(by[k] <= dropped[k] for k in by)
+
+
+METRICS = """\
+# TYPE wncs_conflicts_total counter
+wncs_conflicts_total{plant="plant0"} 2.0
+wncs_conflicts_total{plant="other"} 7.0
+# TYPE wncs_rejected_total counter
+wncs_rejected_total{plant="plant1"} 1.0
+# TYPE wncs_replays_total counter
+wncs_replays_total{plant="plant0"} 5.0
+# TYPE wncs_zenoh_dropped_total counter
+wncs_zenoh_dropped_total{plant="plant0",reason="late"} 3.0
+wncs_zenoh_dropped_total{plant="plant1",reason="late"} 1.0
+wncs_zenoh_dropped_total{plant="plant1",reason="duplicate"} 4.0
+wncs_zenoh_dropped_total{plant="?",reason="unknown_plant"} 9.0
+"""
+
+
+def test_parse_drops_sums_the_run_plants_by_reason():
+    ids = ["plant0", "plant1"]
+    assert parse_drops(METRICS, ids) == {"conflict": 2, "rejected": 1, "late": 4,
+                                         "duplicate": 4}
+    # over zenoh a refused step is already counted as a malformed message
+    assert parse_drops(METRICS, ids, requests=False) == {"late": 4, "duplicate": 4}
+    assert parse_drops(METRICS, ["plant9"]) == {}
+
+
+def test_inproc_reports_the_controller_refusals_of_the_run_only(sc):
+    tr = InprocTransport()
+    tr.create("plant0", {"scenario": sc.name, "policy": POLICY, "seed": 0})
+    csi = np.full((sc.D, sc.L), 1e-7).tolist()
+    tr.step("plant0", {"slot": 5, "csi": csi}, 0.01)
+    for slot in (3, 5):  # an older slot; the same slot with another body
+        with pytest.raises(SlotConflictError):
+            tr.step("plant0", {"slot": slot, "csi": np.full((sc.D, sc.L), 2e-7).tolist()},
+                    0.01)
+    assert tr.drops(["plant0"]) == {"conflict": 2} and tr.drops(["plant1"]) == {}
+    h = Harness(sc, tr, n_plants=1, seed=0, pacing=False)
+    tr.create("plant0", {"scenario": sc.name, "policy": POLICY, "seed": 0})
+    runs = h.run(5)
+    rep = summary(runs, 5, h.dropped, h.dropped_note)
+    assert rep["dropped"] == 0 and rep["dropped_note"] is None and rep["missed_slots"] == 0
 
 
 def test_plants_have_their_own_radios(sc, service):
@@ -188,6 +242,8 @@ def test_garbage_service_reports_every_slot_and_exits_nonzero(sc):
     assert p.returncode == 1
     rep = json.loads(p.stdout)
     assert rep["missed_slots"] == 5 and len(rep["errors"]) == 5
+    # it has no /metrics: the drops are unknown, and the report says why
+    assert rep["dropped"] is None and "/metrics" in rep["dropped_note"]
     assert "Traceback" not in p.stderr
 
 
@@ -218,3 +274,6 @@ def test_restart_mid_run_restores_state():
     restored = int(rep["events"][0].split("restored plant0 at slot ")[1].split()[0])
     assert 29 <= restored <= 34
     assert rep["missed_slots"] <= 1 and rep["fallbacks"] == 0
+    # counters read before the kill and from the new process: the step that carried packets
+    # the restored plant did not schedule (restored before slot 34) is refused, at most once
+    assert rep["dropped_note"] is None and rep["dropped"] <= 1
