@@ -4,7 +4,10 @@ Files are written atomically (temporary file in the same directory, fsync,
 rename, fsync of the directory), so a ``kill -9`` at any moment leaves either
 the previous file or the new one, never a torn one. Snapshots are taken on the
 event loop (consistent with the controller) and written by one background
-thread, so the slot path never waits for the disk.
+thread. The slot path waits for the disk only when that writer lags: the step
+after a snapshot waits until the snapshot is durable, so a ``kill -9`` loses at
+most ``every`` slots at any stepping rate (at the slot period the write has long
+finished and nothing waits).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import threading
 from pathlib import Path
 
 log = logging.getLogger("service.persistence")
+WAIT_S = 5.0  # longest wait for a lagging write before the slot goes on without it
 
 
 def atomic_write(path: Path, data: bytes) -> None:
@@ -42,6 +46,7 @@ class StateStore:
         self.every = every
         self.metrics = metrics
         self._since: dict[str, int] = {}
+        self._pending: dict[str, threading.Event] = {}  # last queued snapshot per plant
         self._q: queue.Queue = queue.Queue()
         self._thread = threading.Thread(target=self._writer, name="state-writer", daemon=True)
         self._thread.start()
@@ -61,23 +66,43 @@ class StateStore:
 
     def _writer(self):
         while True:
-            snap = self._q.get()
-            if snap is None:
+            item = self._q.get()
+            if item is None:
                 return
-            self._write(snap)
+            snap, done = item
+            try:
+                self._write(snap)
+            finally:
+                done.set()
+
+    def _queue(self, ctl) -> None:
+        done = threading.Event()
+        self._pending[ctl.id] = done
+        self._q.put((ctl.snapshot(), done))
+
+    def _wait_durable(self, plant_id: str) -> None:
+        """Block until the plant's last queued snapshot is on disk (normally long done)."""
+        done = self._pending.get(plant_id)
+        if done is not None and not done.wait(WAIT_S):
+            log.warning("state writer is %.0f s behind for plant %s", WAIT_S, plant_id)
+            if self.metrics is not None:
+                self.metrics.state_writes.labels("late").inc()
 
     def stepped(self, ctl) -> None:
-        """Called after every stepped slot; queues a snapshot every ``every`` slots."""
+        """Called after every stepped slot, before its reply; queues a snapshot every
+        ``every`` slots, and first makes sure the previous one is durable."""
+        self._wait_durable(ctl.id)
         n = self._since.get(ctl.id, 0) + 1
         if n >= self.every:
-            self._q.put(ctl.snapshot())
+            self._queue(ctl)
             n = 0
         self._since[ctl.id] = n
 
     def save(self, ctl) -> None:
         """Queue a snapshot now (after create, reset)."""
+        self._wait_durable(ctl.id)
         self._since[ctl.id] = 0
-        self._q.put(ctl.snapshot())
+        self._queue(ctl)
 
     def save_all_now(self, controllers) -> None:
         """Drain the queue and write every plant synchronously (graceful shutdown)."""

@@ -108,14 +108,9 @@ def test_kill_9_loses_at_most_s_slots(tmp_path):
                 states[body["slot"]] = h.get("/v1/plants/default/state").json()
                 return r
 
+            # stepped as fast as the client can (no pacing), killed right after slot 10:
+            # the slot-7 snapshot (the 8th step) must already be durable
             _drive(post, range(11), rng)
-            # the background writer has the slot-7 snapshot (the 8th step) queued
-            deadline = time.monotonic() + 10
-            while time.monotonic() < deadline:
-                f = tmp_path / "default.json"
-                if f.exists() and json.loads(f.read_text())["state"]["slot"] == 7:
-                    break
-                time.sleep(0.02)
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
@@ -126,7 +121,7 @@ def test_kill_9_loses_at_most_s_slots(tmp_path):
     try:
         with httpx.Client(base_url=url) as h:
             st = h.get("/v1/plants/default/state").json()
-            assert 10 - every <= st["slot"] <= 10
+            assert 10 - every <= st["slot"] <= 10 and st["slot"] == 7
             assert st == states[st["slot"]]
             # a later slot after the restart is a gap: the lost slots propagate
             r = h.post("/step", json={"slot": 12, "csi": csi_rows(rng, D, L)})

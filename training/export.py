@@ -17,7 +17,7 @@ import onnx
 import torch
 from torch import nn
 
-from sim.onnx_policy import ModelMismatchError, check_compatible
+from wncs.modelmeta import ModelMismatchError, check_model_metadata
 
 OPSET = 17
 __all__ = ["export_actor", "load_checked", "ModelMismatchError", "git_commit"]
@@ -88,5 +88,5 @@ def load_checked(path, scenario):
 
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     meta = dict(sess.get_modelmeta().custom_metadata_map)
-    check_compatible(meta, scenario, Path(path).name)
+    check_model_metadata(meta, scenario, Path(path).name)
     return sess, meta

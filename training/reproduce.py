@@ -44,10 +44,14 @@ EPISODES, SEED = 100, 0  # SPEC §2 evaluation
 REFERENCE = "sa_aoi+sa_lqr"
 EXTRA_REFERENCES = ("voi+sa_lqr", "oracle")
 
-GCA = ("--algo", "gca", "--preset", "improved", "--teacher", "voi", "--voi-feature", "--bc-log",
-       "--bc-pretrain-steps", "12000")
-"""The shipped GCA-DRL configuration (docs/training.md)."""
+GCA = ("--algo", "gca", "--preset", "improved", "--teacher", "auto", "--com-prior",
+       "--voi-feature", "--bc-log", "--bc-pretrain-steps", "12000")
+"""GCA-DRL as this project trains it (docs/training.md): warm start from the better heuristic
+on held-out TRAIN episodes, the scheduling branch a correction of its matching weights."""
 GCA_EPISODES = 3000
+GCA_EPISODES_LARGE = 2000
+"""Scales with more than 25 devices: the validation curve at L10-N10-M10 flattens by episode
+2,000 (docs/results/curves), and these runs cost 1.5–2× as much per episode."""
 BASELINE_EPISODES = 1500
 """DRL baselines train half the paper's 3,000 episodes (paper preset); their curves show
 where they stand (docs/results/figure4.png)."""
@@ -95,8 +99,14 @@ def _single(mapping: str, label: str) -> Row:
     return _baseline(f"single_td3_{mapping}", label, "--algo", "single_td3", "--mapping", mapping)
 
 
-def _gca(name: str = "gca", label: str = "GCA-DRL", *extra: str, paper: bool = True) -> Row:
-    return Row(name, label, (*GCA, *extra), GCA_EPISODES, paper)
+def _gca(name: str = "gca", label: str = "GCA-DRL", *extra: str, paper: bool = True,
+         episodes: int = GCA_EPISODES) -> Row:
+    return Row(name, label, (*GCA, *extra), episodes, paper)
+
+
+def devices(scenario: str) -> int:
+    _, n, m = (int(p[1:]) for p in scenario.split("-"))
+    return n + m
 
 
 def _td3_ctrl(scheduler: str, layernorm: bool = False) -> Row:
@@ -133,18 +143,21 @@ def table2_rows() -> list[Row]:
              _gca("gca_kappa_log_gain", "GCA-DRL, κ = log-gain", "--knowledge", "log-gain",
                   paper=False),
              _gca("gca_kappa_none", "GCA-DRL, κ = none", "--knowledge", "none", paper=False),
-             _gca("gca_no_cascade", "GCA-DRL without cascade", "--no-cascade", paper=False)]
+             _gca("gca_no_cascade", "GCA-DRL without cascade", "--no-cascade", paper=False),
+             _gca("gca_imitation_only", "GCA-DRL with the Q term off (imitation only)",
+                  "--q-weight", "0", paper=False)]
     return rows + references()
 
 
-def table3_rows() -> list[Row]:
-    """Table III's rows; the paper trains every DRL row with LayerNorm here."""
+def table3_rows(scenario: str = "L5-N5-M5") -> list[Row]:
+    """Table III's rows at one scale; the paper trains every DRL row with LayerNorm here."""
+    ep = GCA_EPISODES if devices(scenario) <= 25 else GCA_EPISODES_LARGE
     return [Row("aoi_greedy+lqr", "AoI-based greedy + Standard LQR"),
             _td3_ctrl("aoi_greedy", layernorm=True),
             _td3_prio("lqr", "TD3 (priority) + Standard LQR"),
             _td3_prio("td3", "TD3 (priority) + Vanilla TD3"),
             _single("prio", "Single TD3 (priority mapping)"),
-            _gca(), *references()]
+            _gca(episodes=ep), *references()]
 
 
 FIGURE4 = ("gca", "td3_prio+td3_ctrl", "single_td3_round", "single_td3_thresh", "single_td3_prio")
@@ -156,7 +169,7 @@ TRAIN_ORDER = ("gca",)  # trained first: the rows the goals are about
 def plan(table: int, scales) -> list[tuple[str, Row]]:
     if table == 2:
         return [("L5-N5-M5", r) for r in table2_rows()]
-    return [(s, r) for s in scales for r in table3_rows()]
+    return [(s, r) for s in scales for r in table3_rows(s)]
 
 
 # ---------------------------------------------------------------- result store
@@ -549,7 +562,8 @@ def reproduce(table: int, scales, jobs: int, train: bool, only: set | None, runs
                 put(s, r, e)
                 continue
         queue.append(Job(s, r, out))
-    queue.sort(key=lambda j: (j.row.name not in TRAIN_ORDER, SCALES.index(j.scenario)))
+    order = list(scales) if table == 3 else list(SCALES)
+    queue.sort(key=lambda j: (j.row.name not in TRAIN_ORDER, order.index(j.scenario)))
     if queue and not train:
         print(f"{len(queue)} rows need training (--no-train): "
               + ", ".join(f"{j.scenario}/{j.row.name}" for j in queue))
@@ -582,7 +596,7 @@ def main(argv=None) -> int:
     p.add_argument("--table", type=int, choices=[2, 3])
     p.add_argument("--figure", type=int, choices=[4])
     p.add_argument("--scales", nargs="+", choices=SCALES, default=list(SCALES),
-                   help="Table III scales (default: all seven)")
+                   help="Table III scales, trained in this order (default: all seven)")
     p.add_argument("--rows", nargs="+", help="only these rows (names as in the table)")
     p.add_argument("--jobs", type=int, default=1, help="training runs side by side")
     p.add_argument("--threads", type=int, default=1, help="torch threads per training run")
