@@ -92,6 +92,12 @@ def test_run_states(tmp_path):
     (out / "eval.json").write_text("{}")
     (out / "actor.onnx").write_bytes(b"x")
     assert rp.run_state(out, r, s) == "done"
+    import fcntl
+
+    with open(out / "run.lock", "w") as lock:  # a training process holds it
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert rp.run_state(out, r, s) == "running"
+    assert rp.run_state(out, r, s) == "done"
     (out / "config.json").write_text(json.dumps({**cfg.to_dict(), "batch_size": 7}))
     assert rp.run_state(out, r, s) == "foreign"
 

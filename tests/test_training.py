@@ -197,6 +197,17 @@ def _other_scenario_same_sizes():
     return from_dict(d)
 
 
+def test_a_run_directory_in_use_is_refused(tmp_path):
+    import fcntl
+
+    from training.train import RunInUseError
+
+    with open(tmp_path / "run.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(RunInUseError, match="in use by another training run"):
+            Trainer(smoke_config(), tmp_path, progress=False).run()
+
+
 def test_a_mismatched_scenario_is_refused(smoke_run):
     out, tr, _ = smoke_run
     with pytest.raises(ModelMismatchError, match="hash") as e:

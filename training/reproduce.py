@@ -19,7 +19,9 @@ row; the next call trains only what is missing. The GCA actor of a scale is ship
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import fcntl
 import hashlib
 import json
 import shlex
@@ -188,6 +190,17 @@ def save_json(path: Path, data: dict) -> None:
     tmp.replace(path)
 
 
+@contextlib.contextmanager
+def locked(path: Path):
+    """An exclusive advisory lock beside ``path`` (reload, change one row, write)."""
+    with open(path.with_suffix(".lock"), "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def cached(stores: list[dict], scenario: str, row: Row, command: str | None) -> dict | None:
     """A finished result of this row made by the same command, from any table."""
     for store in stores:
@@ -250,10 +263,27 @@ def run_dir(root: Path, scenario: str, row: Row) -> Path:
     return root / scenario / f"{row.name}-{row.key(scenario)}"
 
 
+def in_use(out: Path) -> bool:
+    """A training process holds the run directory's lock."""
+    p = out / "run.lock"
+    if not p.exists():
+        return False
+    with open(p) as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(f, fcntl.LOCK_UN)
+    return False
+
+
 def run_state(out: Path, row: Row, scenario: str) -> str:
-    """new | partial | done | diverged | foreign (a directory made by another config)."""
+    """new | running (another process trains it) | partial | done | diverged | foreign
+    (a directory made by another configuration)."""
     if not out.exists():
         return "new"
+    if in_use(out):
+        return "running"
     if (out / "config.json").exists():
         from .train import config_from_args, parse_args
 
@@ -495,13 +525,16 @@ def figure4(path: Path) -> Path | None:
     n = 0
     for name in FIGURE4:
         p = RESULTS / "curves" / f"L5-N5-M5-{name}.csv"
+        label = name
+        if not p.exists() and name == "gca" and (RESULTS / "gca-L5-N5-M5-curve.csv").exists():
+            p, label = RESULTS / "gca-L5-N5-M5-curve.csv", "gca (shipped actor's run)"
         if not p.exists():
             continue
         with open(p) as f:
             rows = list(csv.DictReader(f))
         ep = [int(r["episode"]) for r in rows]
         J = [float(r["running_J"]) for r in rows]
-        ax.semilogy(ep, J, label=name)
+        ax.semilogy(ep, J, label=label)
         n += 1
     if not n:
         plt.close(fig)
@@ -530,8 +563,11 @@ def reproduce(table: int, scales, jobs: int, train: bool, only: set | None, runs
         return evs[s]
 
     def put(s, r, e):
-        store.setdefault(s, {})[r.name] = {"label": r.label, **e}
-        save_json(table_path(table), store)
+        nonlocal store
+        with locked(table_path(table)):  # another reproduction may write the same table
+            store = load_table(table)
+            store.setdefault(s, {})[r.name] = {"label": r.label, **e}
+            save_json(table_path(table), store)
         table_path(table, ".md").write_text(render_table2(store) if table == 2
                                             else render_table3(store))
         print(f"[row] {s} {r.name}: {_cell(store[s][r.name])}", flush=True)
@@ -552,6 +588,9 @@ def reproduce(table: int, scales, jobs: int, train: bool, only: set | None, runs
         if state == "foreign":
             print(f"[skip] {out} holds a run of another configuration; move it away",
                   file=sys.stderr)
+            continue
+        if state == "running":
+            print(f"[skip] {s} {r.name}: another process is training {out}", flush=True)
             continue
         if state in ("done", "diverged"):
             put(s, r, collect(ev(s), s, r, out, ship=True))

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
+import fcntl
 import json
 import math
 import sys
@@ -54,6 +55,10 @@ F32_CLAMP = 1e15
 
 class ConfigMismatchError(ValueError):
     """A checkpoint that belongs to another scenario or model shape."""
+
+
+class RunInUseError(ValueError):
+    """Another process is training into the same run directory."""
 
 
 def _f32(a):
@@ -450,6 +455,12 @@ class Trainer:
     def run(self, resume: bool = False) -> dict:
         cfg, out = self.cfg, self.out
         out.mkdir(parents=True, exist_ok=True)
+        self._lock = open(out / "run.lock", "w")  # held until the process ends
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RunInUseError(f"{out} is in use by another training run; wait for it or "
+                                f"choose another --out") from None
         (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1) + "\n")
         logf = open(out / "train.log", "a")
 
