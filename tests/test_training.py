@@ -337,7 +337,12 @@ def test_auto_teacher_is_the_better_heuristic_on_held_out_train_episodes(tmp_pat
     t, J = choose_teacher(SC, lr, seed=0, episodes=8)
     assert set(J) == {"sa_aoi", "voi"} and J[t] == min(J.values())
     assert choose_teacher(SC, lr, seed=0, episodes=8) == (t, J)
-    tr = Trainer(smoke_config(teacher="auto", com_prior=True, voi_feature=True, episodes=2,
-                              eval_every=0), tmp_path, progress=False)
+    tr = Trainer(smoke_config(teacher="auto", com_prior=True, voi_feature=True, episodes=4,
+                              bc_early_stop=10, eval_every=0), tmp_path, progress=False)
     assert tr.teacher in ("sa_aoi", "voi") and tr.actor.com_prior == \
         {"voi": "voi", "sa_aoi": "aoi"}[tr.teacher]
+    tr.run()
+    log = (tmp_path / "train.log").read_text()
+    # validated before cloning and after each 10 of the 20 steps; the best one is kept
+    assert "behaviour cloning step 10:" in log and "behaviour cloning step 20:" in log
+    assert "behaviour cloning keeps step" in log

@@ -109,6 +109,9 @@ class TrainConfig:
     """Behaviour-cloning loss of a_com on log values (for teachers whose weights span decades)."""
     bc_pretrain_steps: int = 0
     """Behaviour-cloning gradient steps of the actor after the heuristic episodes."""
+    bc_early_stop: int = 0
+    """Validate every so many cloning steps, and before the first; the actor with the lowest
+    validation J is kept (cloning can overfit the heuristic episodes at large scales). 0: off."""
     bc_weight: float = 0.0
     """Weight of the behaviour-cloning term in the TD3 actor loss (TD3+BC); 0 = none."""
     q_weight: float = 1.0

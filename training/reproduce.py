@@ -47,13 +47,14 @@ REFERENCE = "sa_aoi+sa_lqr"
 EXTRA_REFERENCES = ("voi+sa_lqr", "oracle")
 
 GCA = ("--algo", "gca", "--preset", "improved", "--teacher", "auto", "--com-prior",
-       "--voi-feature", "--bc-log", "--bc-pretrain-steps", "12000")
+       "--voi-feature", "--bc-log", "--bc-pretrain-steps", "12000", "--bc-early-stop", "2000")
 """GCA-DRL as this project trains it (docs/training.md): warm start from the better heuristic
 on held-out TRAIN episodes, the scheduling branch a correction of its matching weights."""
-GCA_EPISODES = 3000
-GCA_EPISODES_LARGE = 2000
-"""Scales with more than 25 devices: the validation curve at L10-N10-M10 flattens by episode
-2,000 (docs/results/curves), and these runs cost 1.5–2× as much per episode."""
+GCA_EPISODES = 2000
+GCA_EPISODES_LARGE = 1200
+"""Warm-started runs flatten early: at L10-N10-M10 the validation J of the prior-started
+run moved by 1 % between episodes 1,120 and 3,000 (docs/training.md); scales with more
+than 25 devices cost 2–4× as much per episode and train 1,200."""
 BASELINE_EPISODES = 1500
 """DRL baselines train half the paper's 3,000 episodes (paper preset); their curves show
 where they stand (docs/results/figure4.png)."""

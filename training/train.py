@@ -404,8 +404,22 @@ class Trainer:
         """Behaviour cloning of the actor, then critic-only updates (after the heuristic phase)."""
         cfg = self.cfg
         t0 = time.perf_counter()
-        bl = [self.td3.bc_step(self.buffer.sample(cfg.batch_size))
-              for _ in range(cfg.bc_pretrain_steps)]
+        every = cfg.bc_early_stop or cfg.bc_pretrain_steps
+        best = None
+        if cfg.bc_early_stop:  # the untrained actor (prior + base gain) is a candidate too
+            best = (self.validate(), copy.deepcopy(self.actor.state_dict()), 0)
+        bl = []
+        while len(bl) < cfg.bc_pretrain_steps:
+            n = min(every, cfg.bc_pretrain_steps - len(bl))
+            bl += [self.td3.bc_step(self.buffer.sample(cfg.batch_size)) for _ in range(n)]
+            if cfg.bc_early_stop:
+                J = self.validate()
+                log(f"behaviour cloning step {len(bl)}: validation J {J:.2f}")
+                if J < best[0]:
+                    best = (J, copy.deepcopy(self.actor.state_dict()), len(bl))
+        if best is not None:
+            self.actor.load_state_dict(best[1])
+            log(f"behaviour cloning keeps step {best[2]} (validation J {best[0]:.2f})")
         self.td3.sync_actor_target()
         cl = [self.td3.update(self.buffer.sample(cfg.batch_size), train_actor=False)
               for _ in range(cfg.critic_pretrain_steps)]
@@ -655,6 +669,8 @@ def parse_args(argv=None):
                    help="heuristic to warm-start from; auto: the better one on held-out "
                         "TRAIN-purpose episodes")
     p.add_argument("--bc-pretrain-steps", type=int)
+    p.add_argument("--bc-early-stop", type=int,
+                   help="validate every so many cloning steps (and before them); keep the best")
     p.add_argument("--voi-feature", action=argparse.BooleanOptionalAction, default=None)
     p.add_argument("--bc-log", action=argparse.BooleanOptionalAction, default=None)
     p.add_argument("--com-prior", action=argparse.BooleanOptionalAction, default=None,
@@ -685,7 +701,7 @@ def config_from_args(a) -> TrainConfig:
     for name in ("knowledge", "aoi", "control_output", "scheduler", "controller", "mapping",
                  "n_envs", "updates_per_step", "batch_size", "bc_episodes", "bc_weight",
                  "teacher", "voi_feature", "bc_log", "com_prior", "actor_lr", "q_weight",
-                 "bc_pretrain_steps",
+                 "bc_pretrain_steps", "bc_early_stop",
                  "eval_every", "checkpoint_every", "learning_starts"):
         v = getattr(a, name)
         if v is not None:
