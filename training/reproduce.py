@@ -346,6 +346,8 @@ def collect(ev: Evaluator, scenario: str, row: Row, out: Path, ship: bool) -> di
     e = {**base, **ev.model(row.name, out / "actor.onnx"),
          "episodes_trained": report["episodes_trained"], "wall_s": report["wall_s"],
          "updates": report.get("updates")}
+    if report.get("teacher"):
+        e["teacher"] = report["teacher"]
     if row.name == "gca" and ship:
         dst = MODELS / f"gca-{scenario}.onnx"
         if not dst.exists():
@@ -377,6 +379,8 @@ def shipped_gca(ev: Evaluator, scenario: str, row: Row) -> dict | None:
     e = {"command": " ".join(row.command(scenario)), "commit": pol.meta.get("commit"),
          **ev.model(row.name, path), "episodes_trained": int(pol.meta.get("episodes", 0)),
          "wall_s": None if wall is None else float(wall), "shipped": True}
+    if pol.meta.get("teacher") or cfg.get("teacher") in ("sa_aoi", "voi"):
+        e["teacher"] = pol.meta.get("teacher") or cfg["teacher"]
     return e
 
 
@@ -430,7 +434,9 @@ def goal_lines(scenario: str, entries: dict, rows: list[Row]) -> list[str]:
                    f"{'met' if p['diff'] < 0 else 'missed'}).")
     v = entries.get("voi+sa_lqr")
     if v and v.get("J") is not None:
-        out.append(f"  `voi+sa_lqr` (ours, the GCA teacher): {_num(v['J'], v['J_se'])}.")
+        t = g.get("teacher")
+        out.append(f"  `voi+sa_lqr` (ours): {_num(v['J'], v['J_se'])}"
+                   + (f"; GCA-DRL was warm-started from `{t}+sa_lqr`." if t else "."))
     return out
 
 
