@@ -111,7 +111,8 @@ class TrainConfig:
     """Behaviour-cloning gradient steps of the actor after the heuristic episodes."""
     bc_early_stop: int = 0
     """Validate every so many cloning steps, and before the first; the actor with the lowest
-    validation J is kept (cloning can overfit the heuristic episodes at large scales). 0: off."""
+    validation J is kept, and cloning stops after two validations without improvement (it
+    can overfit the heuristic episodes at large scales). 0: off."""
     bc_weight: float = 0.0
     """Weight of the behaviour-cloning term in the TD3 actor loss (TD3+BC); 0 = none."""
     q_weight: float = 1.0

@@ -417,6 +417,8 @@ class Trainer:
                 log(f"behaviour cloning step {len(bl)}: validation J {J:.2f}")
                 if J < best[0]:
                     best = (J, copy.deepcopy(self.actor.state_dict()), len(bl))
+                elif len(bl) - best[2] >= 2 * every:
+                    break  # two validations without improvement: cloning overfits
         if best is not None:
             self.actor.load_state_dict(best[1])
             log(f"behaviour cloning keeps step {best[2]} (validation J {best[0]:.2f})")
