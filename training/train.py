@@ -408,6 +408,7 @@ class Trainer:
         best = None
         if cfg.bc_early_stop:  # the untrained actor (prior + base gain) is a candidate too
             best = (self.validate(), copy.deepcopy(self.actor.state_dict()), 0)
+            log(f"behaviour cloning step 0: validation J {best[0]:.2f}")
         bl = []
         while len(bl) < cfg.bc_pretrain_steps:
             n = min(every, cfg.bc_pretrain_steps - len(bl))
