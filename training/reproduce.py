@@ -348,6 +348,9 @@ def collect(ev: Evaluator, scenario: str, row: Row, out: Path, ship: bool) -> di
          "updates": report.get("updates")}
     if report.get("teacher"):
         e["teacher"] = report["teacher"]
+    if report.get("best_val"):
+        e["selected_episode"] = report["best_val"]["episode"]
+        e["selected_val_J"] = report["best_val"]["J"]
     if row.name == "gca" and ship:
         dst = MODELS / f"gca-{scenario}.onnx"
         if not dst.exists():
@@ -437,6 +440,10 @@ def goal_lines(scenario: str, entries: dict, rows: list[Row]) -> list[str]:
         t = g.get("teacher")
         out.append(f"  `voi+sa_lqr` (ours): {_num(v['J'], v['J_se'])}"
                    + (f"; GCA-DRL was warm-started from `{t}+sa_lqr`." if t else "."))
+    if g.get("selected_episode") is not None:
+        out.append(f"  Exported actor: the one validated best at episode "
+                   f"{g['selected_episode']} of {g['episodes_trained']} (validation J "
+                   f"{g['selected_val_J']:.1f}, held-out TRAIN episodes).")
     return out
 
 
