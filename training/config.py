@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, fields
 
 ALGOS = ("gca", "td3_ctrl", "td3_prio", "single_td3")
 KNOWLEDGE = ("success", "gain", "log-gain", "none")
-CONTROL_OUTPUTS = ("linear", "tanh", "residual", "gain", "subset")
+CONTROL_OUTPUTS = ("linear", "tanh", "residual", "gain", "subset", "fixed")
 MAPPINGS = ("round", "thresh", "prio")
 
 
@@ -75,7 +75,8 @@ class TrainConfig:
     """a_ctrl = u_scale·h (linear) | u_max·tanh(h) | −F x̂ + u_scale·tanh(h) (residual) |
     −(F + g_scale·tanh(H)) x̂ (gain: a state-dependent gain around the loss-aware LQR) |
     subset: soft schedule-aware LQR over the actuators the branch predicts will be
-    scheduled (trained to predict the matching) plus a gain residual."""
+    scheduled (trained to predict the matching) plus a gain residual; fixed: −F x̂, no
+    control branch (only the scheduling is learned)."""
     kappa_feature: bool = False
     """Add κ̂ = 1 − ε(γ) of every pair (computed in the graph from the CSI) to the actor's
     features, and a_com ⊙ κ̂ to the cascade input."""

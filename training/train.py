@@ -42,7 +42,7 @@ from wncs.scenario import load
 from . import embedding
 from .algorithm import TD3, DivergedError
 from .buffers import ReplayBuffer
-from .config import TrainConfig, improved, paper_faithful
+from .config import CONTROL_OUTPUTS, TrainConfig, improved, paper_faithful
 from .export import export_actor
 from .policies import Actor, TwinCritic, com_shape
 
@@ -659,7 +659,7 @@ def parse_args(argv=None):
     p.add_argument("--no-cascade", action="store_true")
     p.add_argument("--knowledge", choices=list(embedding.KNOWLEDGE))
     p.add_argument("--aoi", action=argparse.BooleanOptionalAction, default=None)
-    p.add_argument("--control-output", choices=["linear", "tanh", "residual", "gain", "subset"])
+    p.add_argument("--control-output", choices=list(CONTROL_OUTPUTS))
     p.add_argument("--scheduler", help="td3_ctrl's fixed scheduler")
     p.add_argument("--controller", choices=["td3", "lqr", "modified_lqr"])
     p.add_argument("--mapping", choices=["round", "thresh", "prio"])
