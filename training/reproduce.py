@@ -264,6 +264,14 @@ def run_dir(root: Path, scenario: str, row: Row) -> Path:
     return root / scenario / f"{row.name}-{row.key(scenario)}"
 
 
+def same_config(have: dict, want: dict, skip=("threads",)) -> bool:
+    """Equal configurations; a field the stored one predates counts at its default."""
+    from .config import TrainConfig
+
+    default = TrainConfig().to_dict()
+    return all(have.get(k, default.get(k)) == v for k, v in want.items() if k not in skip)
+
+
 def in_use(out: Path) -> bool:
     """A training process holds the run directory's lock."""
     p = out / "run.lock"
@@ -290,8 +298,7 @@ def run_state(out: Path, row: Row, scenario: str) -> str:
 
         want = config_from_args(parse_args(row.command(scenario)[3:] + ["--out", str(out)]))
         have = json.loads((out / "config.json").read_text())
-        if {k: v for k, v in have.items() if k != "threads"} != \
-                {k: v for k, v in want.to_dict().items() if k != "threads"}:
+        if not same_config(have, want.to_dict()):
             return "foreign"
     if (out / "eval.json").exists() and (out / "actor.onnx").exists():
         return "done"
@@ -370,9 +377,7 @@ def shipped_gca(ev: Evaluator, scenario: str, row: Row) -> dict | None:
     from .train import config_from_args, parse_args
 
     want = config_from_args(parse_args(row.command(scenario)[3:] + ["--out", "x"])).to_dict()
-    skip = {"threads", "episodes"}
-    if {k: v for k, v in cfg.items() if k not in skip} != \
-            {k: v for k, v in want.items() if k not in skip}:
+    if not same_config(cfg, want, skip=("threads", "episodes")):
         return None
     wall = pol.meta.get("wall_s")
     if wall is None:  # models exported before wall_s was in the metadata
