@@ -350,6 +350,9 @@ def collect(ev: Evaluator, scenario: str, row: Row, out: Path, ship: bool) -> di
                 "wall_s": float(last.get("wall_s", 0.0)),
                 "last_running_J": float(last.get("running_J", "nan"))}
     report = json.loads((out / "eval.json").read_text())
+    made_by = OnnxPolicy(out / "actor.onnx", ev.sc).meta.get("commit")
+    if made_by:  # the commit the actor was trained and exported at
+        base["commit"] = made_by
     e = {**base, **ev.model(row.name, out / "actor.onnx"),
          "episodes_trained": report["episodes_trained"], "wall_s": report["wall_s"],
          "updates": report.get("updates")}
