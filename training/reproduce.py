@@ -350,7 +350,7 @@ def collect(ev: Evaluator, scenario: str, row: Row, out: Path, ship: bool) -> di
                 "wall_s": float(last.get("wall_s", 0.0)),
                 "last_running_J": float(last.get("running_J", "nan"))}
     report = json.loads((out / "eval.json").read_text())
-    made_by = OnnxPolicy(out / "actor.onnx", ev.sc).meta.get("commit")
+    made_by = OnnxPolicy(out / "actor.onnx", ev.sc).meta.get("git_commit")
     if made_by:  # the commit the actor was trained and exported at
         base["commit"] = made_by
     e = {**base, **ev.model(row.name, out / "actor.onnx"),
@@ -387,7 +387,7 @@ def shipped_gca(ev: Evaluator, scenario: str, row: Row) -> dict | None:
         tr = RESULTS / f"training-{scenario}.json"
         wall = json.loads(tr.read_text()).get(scenario, {}).get("gca", {}).get("wall_s") \
             if tr.exists() else None
-    e = {"command": " ".join(row.command(scenario)), "commit": pol.meta.get("commit"),
+    e = {"command": " ".join(row.command(scenario)), "commit": pol.meta.get("git_commit"),
          **ev.model(row.name, path), "episodes_trained": int(pol.meta.get("episodes", 0)),
          "wall_s": None if wall is None else float(wall), "shipped": True}
     if pol.meta.get("teacher") or cfg.get("teacher") in ("sa_aoi", "voi"):
