@@ -29,12 +29,10 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from sim.evaluate import evaluate, loss_rates_for
+from sim.evaluate import evaluate, loss_rates_for, paired_ratio
 from sim.onnx_policy import OnnxPolicy
 from sim.paper import SCALES, TABLE2, TABLE3
 from sim.paths import MODELS, RESULTS, ROOT, scenario_path
@@ -44,7 +42,6 @@ from .export import git_commit
 
 EPISODES, SEED = 100, 0  # SPEC §2 evaluation
 REFERENCE = "sa_aoi+sa_lqr"
-EXTRA_REFERENCES = ("voi+sa_lqr", "oracle")
 
 GCA = ("--algo", "gca", "--preset", "improved", "--teacher", "auto", "--com-prior",
        "--voi-feature", "--bc-log", "--bc-pretrain-steps", "12000", "--bc-early-stop", "2000")
@@ -86,7 +83,6 @@ class Row:
 
 SCHED_LABEL = {"random": "Random", "round_robin": "Round-robin", "persistent": "Persistent",
                "csi_greedy": "CSI-based greedy", "aoi_greedy": "AoI-based greedy"}
-CTRL_LABEL = {"modified_lqr": "Modified LQR", "lqr": "Standard LQR", "td3_ctrl": "Vanilla TD3"}
 
 
 def _baseline(name: str, label: str, *args: str) -> Row:
@@ -231,11 +227,7 @@ class Evaluator:
             return {"J": None, "status": "not converged", "info": r.get("info")}
         e = {"J": r["J"], "J_se": r["J_se"], "J_true": r["J_true"], "parts": r["parts"],
              "status": "ok"}
-        ref = self.reference()
-        d = np.asarray(r["episode_J"]) - np.asarray(ref["episode_J"])
-        e[f"paired_vs_{REFERENCE}"] = {"diff": float(d.mean()),
-                                      "diff_se": float(d.std(ddof=1) / np.sqrt(d.size)),
-                                      "ratio": float(r["J"] / ref["J"])}
+        e[f"paired_vs_{REFERENCE}"] = paired_ratio(r, self.reference())
         return e
 
     def by_name(self, name: str) -> dict:
@@ -257,7 +249,6 @@ class Job:
     row: Row
     out: Path
     proc: subprocess.Popen | None = None
-    started: float = field(default_factory=time.time)
 
 
 def run_dir(root: Path, scenario: str, row: Row) -> Path:
@@ -316,7 +307,6 @@ def start(job: Job, threads: int) -> None:
         argv.append("--resume")
     stdout = open(job.out / "stdout.log", "a")
     job.proc = subprocess.Popen(argv, stdout=stdout, stderr=subprocess.STDOUT, cwd=ROOT)
-    job.started = time.time()
     print(f"[train] {job.scenario} {job.row.name}: {shlex.join(argv[1:])}", flush=True)
 
 
@@ -491,7 +481,7 @@ def render_table2(store: dict) -> str:
             (f"{p['diff']:+.3g}" if p else "")
         lines.append(f"| `{r.name}` {r.label} | {paper} | {_cell(e)} | {parts} | {vs} | "
                      f"{_budget(e)} |")
-    lines += ["", "## Goals", "", *goal_lines(sc, entries, [r for r in rows]), ""]
+    lines += ["", "## Goals", "", *goal_lines(sc, entries, rows), ""]
     lines += _diverged_notes({sc: entries}, rows)
     return "\n".join(lines) + "\n"
 
