@@ -18,6 +18,7 @@ from wncs.cost import aoi_next
 from wncs.lqr import dlqr
 from wncs.matching import assign, channel_of, from_channels, is_valid
 from wncs.policies import (
+    AlternatingAoI,
     AoIGreedy,
     CSIGreedy,
     Observation,
@@ -394,6 +395,47 @@ def test_sa_aoi_prefers_older_device(sc):
     np.testing.assert_array_equal(channel_of(Dm), [-1, -1, -1, 0, -1])
 
 
+def _brute_best(w, L):
+    return max(sum(w[d, l] for l, d in enumerate(p) if d is not None)
+               for p in itertools.product([None, *range(w.shape[0])], repeat=L)
+               if len({d for d in p if d is not None}) == sum(d is not None for d in p))
+
+
+def test_alt_aoi_is_the_max_weight_matching_of_its_weights(sc):
+    rng = np.random.default_rng(5)
+    succ_t = success_table(GAINS, 23.0, -60.0, 2.0, 200)
+    for _ in range(20):
+        hidx = rng.integers(0, 10, (sc.D, sc.L))
+        aoi = rng.integers(0, 4, sc.D)
+        w_dev = np.where(np.arange(sc.D) < sc.M, aoi + 1.0,
+                         np.where(aoi > 0, 1e3 + aoi, 0.0))
+        w = w_dev[:, None] * succ_t[hidx]
+        Dm = AlternatingAoI(sc).schedule(obs_for(sc, GAINS[hidx], aoi))[0]
+        np.testing.assert_array_equal(Dm, assign(w))
+        assert w[Dm].sum() == pytest.approx(_brute_best(w, sc.L), abs=1e-6 * sc.L)
+        # an actuator acknowledged in the last slot (AoI 0) waits
+        assert not Dm[sc.M:][aoi[sc.M:] == 0].any()
+
+
+def test_alt_aoi_schedules_the_predicted_actuators_when_channels_suffice(sc):
+    """Owed actuators with a usable channel all get one when they have distinct good channels;
+    sensors never displace them, whatever their AoI."""
+    csi = np.full((sc.D, sc.L), 1e-10)
+    csi[sc.M + 0, 0] = csi[sc.M + 1, 1] = 1e-5  # each actuator has its own good channel
+    csi[:sc.M, :] = 1e-5  # every sensor could use every channel
+    aoi = np.array([50, 60, 70, 1, 2])  # sensors far older than the actuators
+    sch = AlternatingAoI(sc)
+    o = obs_for(sc, csi, aoi)
+    Dm = sch.schedule(o)[0]
+    kap = success_table(GAINS, 23.0, -60.0, 2.0, 200)[np.searchsorted(GAINS, csi)]
+    pred = sch.predicted_actuators(aoi[None], kap[None])[0]
+    np.testing.assert_array_equal(pred, [True, True])
+    np.testing.assert_array_equal(Dm[sc.M:].any(axis=1), pred)
+    np.testing.assert_array_equal(channel_of(Dm)[sc.M:], [0, 1])
+    assert channel_of(Dm)[:sc.M].tolist().count(2) == 1  # the last channel to the oldest...
+    assert channel_of(Dm)[2] == 2  # ...sensor (AoI 70)
+
+
 # --------------------------------------------------------------------------- policies
 
 
@@ -405,7 +447,7 @@ def test_policy_names_and_construction(default_scenario):
     for s in ("round_robin", "persistent", "aoi_greedy", "csi_greedy", "random"):
         for c in ("lqr", "modified_lqr"):
             assert f"{s}+{c}" in names
-    assert "sa_aoi+sa_lqr" in names and "oracle" in names
+    assert {"sa_aoi+sa_lqr", "voi+sa_lqr", "alt_aoi+sa_lqr", "oracle"} <= set(names)
     rates = load_loss_rates(sc)
     assert rates is not None, "models/loss_rates.json is stale for the default scenario"
     for n in names:

@@ -330,13 +330,61 @@ def test_com_prior_starts_at_the_teachers_matching_and_exports(prior, tmp_path):
         Actor(SC.K, SC.M, SC.N, SC.L, com=(SC.D, SC.L), hidden=HID, com_prior="voi")
 
 
+def test_alt_prior_and_turns_control_start_at_alt_aoi_and_export(tmp_path):
+    """The untrained actor with the alt_aoi prior reproduces alt_aoi's matching, and its
+    'turns' control equals sa_lqr over the matched actuators whenever they are the
+    predicted ones (owed a command, usable channel); ONNX agrees with torch."""
+    import onnxruntime as ort
+
+    from training.export import export_actor
+    from wncs.lqr import SubsetGain, modified_lqr
+    from wncs.policies import AlternatingAoI
+
+    lr = load_loss_rates(SC)
+    sol = modified_lqr(SC.A, SC.B, SC.Q, SC.R, SC.beta, lr["sa_aoi"])
+    gain = SubsetGain(SC.A, SC.B, SC.R, sol.S, SC.beta)
+    radio = (10.0 ** ((SC.p_max_dbm - SC.noise_dbm) / 10.0), SC.rate, SC.blocklength)
+    actor = Actor(SC.K, SC.M, SC.N, SC.L, com=(SC.D, SC.L), control_output="turns",
+                  hidden=HID, use_aoi=True, radio=radio, com_prior="alt",
+                  subset=(gain.G, gain.H), g_scale=np.ones((SC.N, SC.K)))
+    o = random_states(SC, 400, seed=4)
+    o.aoi[:, SC.M:] = np.random.default_rng(1).integers(0, 2, size=(400, SC.N))
+    with torch.no_grad():
+        a_com, a_ctrl = actor(**obs_tensors(o, True))
+    kap = embedding.kappa(SC, o.csi)
+    D = embedding.gca_assign(a_com.double().numpy(), kap)
+    alt = AlternatingAoI(SC)
+    T = alt.schedule(o)
+    w = alt.device_weights(o.aoi)[:, :, None] * kap
+    np.testing.assert_allclose((w * D).sum(axis=(1, 2)), (w * T).sum(axis=(1, 2)), rtol=1e-5)
+    sched = D[:, SC.M:].any(axis=2)
+    pred = alt.predicted_actuators(o.aoi, kap)
+    same = (sched == pred).all(axis=1)
+    assert same.mean() > 0.5
+    u_ref = gain(o.x_hat, sched)
+    np.testing.assert_allclose(np.where(sched, a_ctrl.double().numpy(), 0.0)[same],
+                               u_ref[same], rtol=1e-3, atol=1e-3 * np.abs(u_ref).max())
+    path = export_actor(actor, tmp_path / "a.onnx", SC, {"algo": "gca", "mapping": "gca",
+                                                         "knowledge": "success"})
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    feeds = {k: np.asarray(getattr(o, k), dtype=np.float32)
+             for k in ("x_hat", "P", "u_prev", "csi", "aoi")}
+    a_com_o, a_ctrl_o = sess.run(["a_com", "a_ctrl"], feeds)
+    np.testing.assert_allclose(a_com_o, a_com.numpy(), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(a_ctrl_o, a_ctrl.numpy(), rtol=1e-4,
+                               atol=1e-4 * np.abs(a_ctrl.numpy()).max())
+
+
 def test_auto_teacher_is_the_better_heuristic_on_held_out_train_episodes(tmp_path):
-    from training.train import choose_teacher
+    from training.train import TEACHERS, choose_teacher
 
     lr = load_loss_rates(SC)
     t, J = choose_teacher(SC, lr, seed=0, episodes=8)
     assert set(J) == {"sa_aoi", "voi"} and J[t] == min(J.values())
     assert choose_teacher(SC, lr, seed=0, episodes=8) == (t, J)
+    t3, J3 = choose_teacher(SC, lr, seed=0, episodes=8, teachers=TEACHERS)
+    assert set(J3) == set(TEACHERS) and J3[t3] == min(J3.values())
+    assert {k: J3[k] for k in J} == J  # the same held-out episodes for every candidate
     tr = Trainer(smoke_config(teacher="auto", com_prior=True, voi_feature=True, episodes=4,
                               bc_early_stop=10, eval_every=0), tmp_path, progress=False)
     assert tr.teacher in ("sa_aoi", "voi") and tr.actor.com_prior == \

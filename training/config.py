@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, fields
 
 ALGOS = ("gca", "td3_ctrl", "td3_prio", "single_td3")
 KNOWLEDGE = ("success", "gain", "log-gain", "none")
-CONTROL_OUTPUTS = ("linear", "tanh", "residual", "gain", "subset", "fixed")
+CONTROL_OUTPUTS = ("linear", "tanh", "residual", "gain", "subset", "fixed", "turns")
 MAPPINGS = ("round", "thresh", "prio")
 
 
@@ -76,7 +76,9 @@ class TrainConfig:
     −(F + g_scale·tanh(H)) x̂ (gain: a state-dependent gain around the loss-aware LQR) |
     subset: soft schedule-aware LQR over the actuators the branch predicts will be
     scheduled (trained to predict the matching) plus a gain residual; fixed: −F x̂, no
-    control branch (only the scheduling is learned)."""
+    control branch (only the scheduling is learned); turns: schedule-aware LQR over the
+    actuators the alt_aoi prior schedules (computed in the graph) plus a gain residual.
+    ``gain`` with ``com_prior`` and the alt_aoi teacher becomes ``turns``."""
     kappa_feature: bool = False
     """Add κ̂ = 1 − ε(γ) of every pair (computed in the graph from the CSI) to the actor's
     features, and a_com ⊙ κ̂ to the cascade input."""
@@ -98,9 +100,12 @@ class TrainConfig:
     """Episodes played by the heuristic sa_aoi+sa_lqr at the start (counted in ``episodes``)."""
     teacher: str = "sa_aoi"
     """Heuristic the actor is cloned from: sa_aoi (+sa_lqr), voi (+sa_lqr, value of
-    information) or auto (the one with the lower J on held-out TRAIN-purpose episodes).
+    information), alt_aoi (+sa_lqr, actuators taking turns) or auto (the one with the
+    lower J on held-out TRAIN-purpose episodes).
     The a_com target is the teacher's matching weight normalised by its per-plant maximum,
     so that the embedding reproduces the teacher's matching."""
+    teachers: tuple[str, ...] = ("sa_aoi", "voi")
+    """The heuristics ``teacher = auto`` chooses from."""
     voi_feature: bool = False
     """Add log value-of-information of every device (from x̂, P, in the graph) to the features."""
     com_prior: bool = False
@@ -137,14 +142,16 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["hidden"] = list(self.hidden)
+        d["teachers"] = list(self.teachers)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
         names = {f.name for f in fields(cls)}
         d = {k: v for k, v in d.items() if k in names}
-        if "hidden" in d:
-            d["hidden"] = tuple(d["hidden"])
+        for k in ("hidden", "teachers"):
+            if k in d:
+                d[k] = tuple(d[k])
         return cls(**d)
 
     def validate(self) -> None:
@@ -154,8 +161,9 @@ class TrainConfig:
                                      ("mapping", self.mapping, MAPPINGS)):
             if value not in allowed:
                 raise ValueError(f"{name} '{value}' unknown (choose from {', '.join(allowed)})")
-        if self.teacher not in ("sa_aoi", "voi", "auto"):
-            raise ValueError(f"teacher '{self.teacher}' unknown (sa_aoi, voi, auto)")
+        for t in (self.teacher, *self.teachers):
+            if t not in ("sa_aoi", "voi", "alt_aoi", "auto") or (t == "auto" and t != self.teacher):
+                raise ValueError(f"teacher '{t}' unknown (sa_aoi, voi, alt_aoi; or auto)")
         if self.controller not in ("td3", "lqr", "modified_lqr"):
             raise ValueError(f"controller '{self.controller}' unknown (td3, lqr, modified_lqr)")
         if self.episodes < 1 or self.n_envs < 1:

@@ -19,6 +19,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from wncs.policies import TURN_PRIORITY
+
 LN10 = math.log(10.0)
 X_CLAMP = 1e6  # the analytic critic baseline is evaluated on x̂ clamped here (float32 range)
 
@@ -137,7 +139,10 @@ class Actor(nn.Module):
         matching will schedule, p ∈ (0, 1)^N, and u = −G(p)⁻¹ (p ⊙ H x̂) − (g_scale ⊙
         tanh(H_res)) x̂ with G(p) = diag(p) Gs diag(p) + diag(1 − p), Gs = R + β BᵀSB,
         H = β BᵀSA — at binary p exactly sa_lqr over the predicted set, solved in
-        the graph by unrolled conjugate gradients (ONNX has no linear solve).
+        the graph by unrolled conjugate gradients (ONNX has no linear solve);
+        ``turns`` (with the ``alt`` prior) the same solve over the actuators alt_aoi
+        schedules, which the graph computes exactly from the AoI and κ̂ (owed a
+        command and a channel with κ̂ > 0.5), plus the gain residual of ``gain``.
     cascade : bool
         The control branch sees [features, a_com] (gradient flows into the scheduling branch).
     shared : bool
@@ -146,11 +151,13 @@ class Actor(nn.Module):
         Base gain of ``residual``, ``gain`` and ``fixed``.
     g_scale : tensor (N, K)
         Bound of the gain correction of ``gain``.
-    com_prior : {None, "voi", "aoi"}
+    com_prior : {None, "voi", "aoi", "alt"}
         gca only: a_com = σ(logit(q) + h), q the teacher's matching weight per device
         over its per-plant maximum — (v_d + 10⁻³)/max for the value-of-information
-        teacher (needs ``voi``), (AoI_d + 1)/max for sa_aoi (needs ``use_aoi``) —
-        broadcast over channels, clipped to [10⁻⁶, 1 − 10⁻⁶]; h is the scheduling
+        teacher (needs ``voi``), (AoI_d + 1)/max for sa_aoi (needs ``use_aoi``),
+        alt_aoi's weights (sensors AoI + 1, actuators 10³ + AoI when owed a command,
+        else 0) for ``alt`` — broadcast over channels, clipped to [10⁻⁶, 1 − 10⁻⁶]
+        (``alt``: a zero weight to 10⁻⁸, below the matching's drop threshold); h is the scheduling
         branch, whose output layer starts at zero, so the actor starts at the
         teacher's matching and learns a correction of it.
     """
@@ -168,13 +175,16 @@ class Actor(nn.Module):
         self.shared = shared
         self.use_aoi = use_aoi
         self.features = Features(K, M, N, L, x_scale, p_scale, u_scale, use_aoi, radio, voi)
-        if com_prior not in (None, "voi", "aoi"):
-            raise ValueError(f"com_prior '{com_prior}' unknown (voi, aoi)")
+        if com_prior not in (None, "voi", "aoi", "alt"):
+            raise ValueError(f"com_prior '{com_prior}' unknown (voi, aoi, alt)")
         if com_prior and (self.com is None or len(self.com) != 2 or shared):
             raise ValueError("com_prior needs the gca scheduling branch (M+N, L)")
-        if (com_prior == "voi" and voi is None) or (com_prior == "aoi" and not use_aoi):
+        if (com_prior == "voi" and voi is None) or (com_prior in ("aoi", "alt") and not use_aoi):
             raise ValueError(f"com_prior '{com_prior}' needs the "
                              f"{'voi feature' if com_prior == 'voi' else 'aoi input'}")
+        if control_output == "turns" and (not use_aoi or radio is None or subset is None):
+            raise ValueError("control_output 'turns' needs the aoi input, the κ̂ feature "
+                             "(radio) and subset=(Gs, H)")
         self.com_prior = com_prior
         # the cascade also passes a_com ⊙ κ̂ (the matching weights) when κ̂ is a feature
         self.cascade_kappa = bool(self.cascade and radio is not None and len(self.com) == 2)
@@ -191,7 +201,8 @@ class Actor(nn.Module):
         elif control_output == "subset":
             raise ValueError("control_output 'subset' needs subset=(Gs, H)")
         self.sched_logits = None  # last predicted schedule logits (subset), for the aux loss
-        n_ctrl = {"gain": N * K, "fixed": 0, "subset": N + N * K}.get(control_output, N)
+        n_ctrl = {"gain": N * K, "turns": N * K, "fixed": 0,
+                  "subset": N + N * K}.get(control_output, N)
         self.n_ctrl = n_ctrl
         fd = self.features.dim
         if shared:
@@ -210,7 +221,7 @@ class Actor(nn.Module):
         if self.com_prior:  # the scheduling branch starts as a zero correction of the prior
             nn.init.zeros_(self.com_branch[-1].weight)
             nn.init.zeros_(self.com_branch[-1].bias)
-        if last is not None and control_output in ("gain", "residual"):
+        if last is not None and control_output in ("gain", "residual", "turns"):
             # start exactly at the base gain
             nn.init.zeros_(last.weight)
             nn.init.zeros_(last.bias)
@@ -246,21 +257,37 @@ class Actor(nn.Module):
             a_com = x_hat.new_zeros((B, self.M + self.N, self.L))
         else:
             a_com = torch.sigmoid(logits).reshape((B,) + self.com)
-        return a_com, self._control(h, x_hat)
+        mask = self.turn_mask(csi, aoi) if self.control_output == "turns" else None
+        return a_com, self._control(h, x_hat, mask)
+
+    def turn_mask(self, csi, aoi):
+        """The actuators alt_aoi schedules: owed a command (AoI > 0) and a channel with
+        κ̂ > 0.5 — float (B, N), computed in the graph (wncs.policies.AlternatingAoI)."""
+        M = self.M
+        owed = (aoi[:, M:] > 0.5).float()
+        usable = (torch.amax(self.features.kappa_hat(csi)[:, M:], dim=2) > 0.5).float()
+        return owed * usable
 
     def prior_logits(self, x_hat, P, aoi):
         """logit of the teacher's normalised matching weight, (B, (M+N)·L)."""
         B = x_hat.shape[0]
+        lo = 1e-6
         if self.com_prior == "voi":
             x = torch.clamp(x_hat, -X_CLAMP, X_CLAMP)
             w = self.features.voi_values(x, torch.clamp(P, -X_CLAMP, X_CLAMP)) + 1e-3
+        elif self.com_prior == "alt":
+            a = torch.clamp(aoi, min=0.0)
+            M = self.M
+            act = torch.where(a[:, M:] > 0.5, TURN_PRIORITY + a[:, M:], torch.zeros_like(a[:, M:]))
+            w = torch.cat([a[:, :M] + 1.0, act], dim=1)
+            lo = 1e-8  # an actuator that waits stays below the matching's drop threshold
         else:
             w = torch.clamp(aoi, min=0.0) + 1.0
-        q = torch.clamp(w / torch.amax(w, dim=1, keepdim=True), 1e-6, 1.0 - 1e-6)
+        q = torch.clamp(w / torch.amax(w, dim=1, keepdim=True), lo, 1.0 - 1e-6)
         lg = torch.log(q) - torch.log1p(-q)
         return lg[:, :, None].expand(B, self.M + self.N, self.L).reshape(B, -1)
 
-    def _control(self, h, x_hat):
+    def _control(self, h, x_hat, mask=None):
         co = self.control_output
         if co == "linear":
             return self.u_scale * h
@@ -275,11 +302,24 @@ class Actor(nn.Module):
             N, K = self.N, self.K
             self.sched_logits = h[:, :N]
             p = torch.sigmoid(h[:, :N])
-            G = p[:, :, None] * self.Gs[None] * p[:, None, :] + torch.diag_embed(1.0 - p)
+            G = _masked_system(self.Gs, p)
             z = _cg(G, p * (x_hat @ self.Hs.T), N + 2)
             dF = self.g_scale * torch.tanh(h[:, N:].reshape(-1, N, K))
             return -z - torch.einsum("bnk,bk->bn", dF, x_hat)
+        if co == "turns":
+            N, K = self.N, self.K
+            G = _masked_system(self.Gs, mask)
+            z = _cg(G, mask * (x_hat @ self.Hs.T), N + 2)
+            dF = self.g_scale * torch.tanh(h.reshape(-1, N, K))
+            return -z - torch.einsum("bnk,bk->bn", dF, x_hat)
         return -x_hat @ self.F.T  # fixed
+
+
+def _masked_system(Gs, p):
+    """diag(p) Gs diag(p) + diag(1 − p) (B, N, N): at binary p the subset's system, identity
+    rows elsewhere (wncs.lqr.SubsetGain); no diag_embed, which ONNX opset 17 lacks."""
+    eye = torch.eye(Gs.shape[0], dtype=p.dtype)
+    return p[:, :, None] * Gs[None] * p[:, None, :] + (1.0 - p)[:, :, None] * eye[None]
 
 
 def _cg(G, b, iters: int):

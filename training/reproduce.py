@@ -43,10 +43,14 @@ from .export import git_commit
 EPISODES, SEED = 100, 0  # SPEC §2 evaluation
 REFERENCE = "sa_aoi+sa_lqr"
 
-GCA = ("--algo", "gca", "--preset", "improved", "--teacher", "auto", "--com-prior",
-       "--voi-feature", "--bc-log", "--bc-pretrain-steps", "12000", "--bc-early-stop", "2000")
-"""GCA-DRL as this project trains it (docs/training.md): warm start from the better heuristic
-on held-out TRAIN episodes, the scheduling branch a correction of its matching weights."""
+GCA_V1 = ("--algo", "gca", "--preset", "improved", "--teacher", "auto", "--com-prior",
+          "--voi-feature", "--bc-log", "--bc-pretrain-steps", "12000", "--bc-early-stop", "2000")
+"""The earlier GCA command (teachers sa_aoi and voi); the Table II ablations change it."""
+GCA = (*GCA_V1, "--teachers", "sa_aoi", "voi", "alt_aoi")
+"""GCA-DRL as this project trains it (docs/training.md): warm start from the best of three
+heuristics on held-out TRAIN episodes, the scheduling branch a correction of its matching
+weights; with the alt_aoi teacher the control branch commands for the actuator set the
+prior schedules, which the graph computes."""
 GCA_EPISODES = 2000
 GCA_EPISODES_LARGE = 1200
 """Warm-started runs flatten early: at L10-N10-M10 the validation J of the prior-started
@@ -55,6 +59,11 @@ than 25 devices cost 2–4× as much per episode and train 1,200."""
 BASELINE_EPISODES = 1500
 """DRL baselines train half the paper's 3,000 episodes (paper preset); their curves show
 where they stand (docs/results/figure4.png)."""
+BASELINE_EPISODES_SCALES = 400
+"""Table III's DRL baselines at the scales other than L5-N5-M5: at L5-N5-M5 every one of
+them had settled by episode 300 of 1,500 (vanilla-TD3 control diverged before episode 150,
+single TD3 flat from episode 270, TD3 priority rising or oscillating from the start; the
+curves in docs/results/curves/), and a scale costs up to 4× as much per episode."""
 
 
 @dataclass(frozen=True)
@@ -85,22 +94,28 @@ SCHED_LABEL = {"random": "Random", "round_robin": "Round-robin", "persistent": "
                "csi_greedy": "CSI-based greedy", "aoi_greedy": "AoI-based greedy"}
 
 
-def _baseline(name: str, label: str, *args: str) -> Row:
-    return Row(name, label, ("--preset", "paper", *args), BASELINE_EPISODES)
+def _baseline(name: str, label: str, *args: str, episodes: int = BASELINE_EPISODES) -> Row:
+    return Row(name, label, ("--preset", "paper", *args), episodes)
 
 
-def _td3_prio(controller: str, label: str) -> Row:
+def _td3_prio(controller: str, label: str, episodes: int = BASELINE_EPISODES) -> Row:
     return _baseline(f"td3_prio+{controller.replace('td3', 'td3_ctrl')}", label,
-                     "--algo", "td3_prio", "--controller", controller)
+                     "--algo", "td3_prio", "--controller", controller, episodes=episodes)
 
 
-def _single(mapping: str, label: str) -> Row:
-    return _baseline(f"single_td3_{mapping}", label, "--algo", "single_td3", "--mapping", mapping)
+def _single(mapping: str, label: str, episodes: int = BASELINE_EPISODES) -> Row:
+    return _baseline(f"single_td3_{mapping}", label, "--algo", "single_td3", "--mapping", mapping,
+                     episodes=episodes)
 
 
 def _gca(name: str = "gca", label: str = "GCA-DRL", *extra: str, paper: bool = True,
-         episodes: int = GCA_EPISODES) -> Row:
-    return Row(name, label, (*GCA, *extra), episodes, paper)
+         episodes: int = GCA_EPISODES, base: tuple = GCA) -> Row:
+    return Row(name, label, (*base, *extra), episodes, paper)
+
+
+def _ablation(name: str, label: str, *extra: str) -> Row:
+    """GCA_V1 plus one change: at L5-N5-M5 both GCA commands pick the voi teacher."""
+    return _gca(name, label, *extra, paper=False, base=GCA_V1)
 
 
 def devices(scenario: str) -> int:
@@ -108,18 +123,20 @@ def devices(scenario: str) -> int:
     return n + m
 
 
-def _td3_ctrl(scheduler: str, layernorm: bool = False) -> Row:
+def _td3_ctrl(scheduler: str, layernorm: bool = False, episodes: int = BASELINE_EPISODES) -> Row:
     args = ["--algo", "td3_ctrl", "--scheduler", scheduler]
     if layernorm:
         args.append("--layernorm")
     return _baseline(f"{scheduler}+td3_ctrl",
                      f"{SCHED_LABEL[scheduler]} + Vanilla TD3{' (LayerNorm)' if layernorm else ''}",
-                     *args)
+                     *args, episodes=episodes)
 
 
 def references() -> list[Row]:
     return [Row(REFERENCE, "Success-aware AoI + schedule-aware LQR (ours)", paper=False),
             Row("voi+sa_lqr", "Value of information + schedule-aware LQR (ours)", paper=False),
+            Row("alt_aoi+sa_lqr", "Success-aware AoI, actuators taking turns + schedule-aware "
+                "LQR (ours)", paper=False),
             Row("oracle", "No contention + LQR (floor)", paper=False)]
 
 
@@ -135,27 +152,28 @@ def table2_rows() -> list[Row]:
              _single("thresh", "Single TD3 (threshold mapping)"),
              _single("prio", "Single TD3 (priority mapping)"),
              _gca()]
-    rows += [_gca("gca_no_layernorm", "GCA-DRL without LayerNorm", "--no-layernorm", paper=False),
-             _gca("gca_no_partial_gradient", "GCA-DRL without partial policy gradient",
-                  "--no-partial-gradient", paper=False),
-             _gca("gca_kappa_gain", "GCA-DRL, κ = raw gain", "--knowledge", "gain", paper=False),
-             _gca("gca_kappa_log_gain", "GCA-DRL, κ = log-gain", "--knowledge", "log-gain",
-                  paper=False),
-             _gca("gca_kappa_none", "GCA-DRL, κ = none", "--knowledge", "none", paper=False),
-             _gca("gca_no_cascade", "GCA-DRL without cascade", "--no-cascade", paper=False),
-             _gca("gca_imitation_only", "GCA-DRL with the Q term off (imitation only)",
-                  "--q-weight", "0", paper=False)]
+    rows += [_ablation("gca_v1", "GCA-DRL, teachers sa_aoi and voi (the ablations' base)"),
+             _ablation("gca_no_layernorm", "GCA-DRL without LayerNorm", "--no-layernorm"),
+             _ablation("gca_no_partial_gradient", "GCA-DRL without partial policy gradient",
+                       "--no-partial-gradient"),
+             _ablation("gca_kappa_gain", "GCA-DRL, κ = raw gain", "--knowledge", "gain"),
+             _ablation("gca_kappa_log_gain", "GCA-DRL, κ = log-gain", "--knowledge", "log-gain"),
+             _ablation("gca_kappa_none", "GCA-DRL, κ = none", "--knowledge", "none"),
+             _ablation("gca_no_cascade", "GCA-DRL without cascade", "--no-cascade"),
+             _ablation("gca_imitation_only", "GCA-DRL with the Q term off (imitation only)",
+                       "--q-weight", "0")]
     return rows + references()
 
 
 def table3_rows(scenario: str = "L5-N5-M5") -> list[Row]:
     """Table III's rows at one scale; the paper trains every DRL row with LayerNorm here."""
     ep = GCA_EPISODES if devices(scenario) <= 25 else GCA_EPISODES_LARGE
+    bl = BASELINE_EPISODES if scenario == "L5-N5-M5" else BASELINE_EPISODES_SCALES
     return [Row("aoi_greedy+lqr", "AoI-based greedy + Standard LQR"),
-            _td3_ctrl("aoi_greedy", layernorm=True),
-            _td3_prio("lqr", "TD3 (priority) + Standard LQR"),
-            _td3_prio("td3", "TD3 (priority) + Vanilla TD3"),
-            _single("prio", "Single TD3 (priority mapping)"),
+            _td3_ctrl("aoi_greedy", layernorm=True, episodes=bl),
+            _td3_prio("lqr", "TD3 (priority) + Standard LQR", episodes=bl),
+            _td3_prio("td3", "TD3 (priority) + Vanilla TD3", episodes=bl),
+            _single("prio", "Single TD3 (priority mapping)", episodes=bl),
             _gca(episodes=ep), *references()]
 
 
@@ -215,12 +233,16 @@ class Evaluator:
     def __init__(self, scenario: str):
         self.sc = load(scenario_path(scenario))
         self.loss_rates, _ = loss_rates_for(self.sc)
-        self._ref = None
+        self._named: dict[str, dict] = {}
+
+    def named(self, name: str) -> dict:
+        """The raw evaluation of a policy by name (per-episode costs kept for pairing)."""
+        if name not in self._named:
+            self._named[name] = evaluate(self.sc, name, EPISODES, SEED, self.loss_rates)
+        return self._named[name]
 
     def reference(self) -> dict:
-        if self._ref is None:
-            self._ref = evaluate(self.sc, REFERENCE, EPISODES, SEED, self.loss_rates)
-        return self._ref
+        return self.named(REFERENCE)
 
     def entry(self, r: dict) -> dict:
         if r.get("J") is None:
@@ -237,9 +259,13 @@ class Evaluator:
         e.update({"episodes_trained": 0, "wall_s": 0.0})
         return e
 
-    def model(self, name: str, path: Path) -> dict:
+    def model(self, name: str, path: Path, teacher: str | None = None) -> dict:
+        """A trained row; with ``teacher`` also paired with ``<teacher>+sa_lqr``."""
         r = evaluate(self.sc, name, EPISODES, SEED, policy=OnnxPolicy(path, self.sc))
-        return self.entry(r)
+        e = self.entry(r)
+        if teacher and r.get("J") is not None:
+            e["paired_vs_teacher"] = paired_ratio(r, self.named(f"{teacher}+sa_lqr"))
+        return e
 
 
 # ---------------------------------------------------------------- training runs
@@ -343,7 +369,7 @@ def collect(ev: Evaluator, scenario: str, row: Row, out: Path, ship: bool) -> di
     made_by = OnnxPolicy(out / "actor.onnx", ev.sc).meta.get("git_commit")
     if made_by:  # the commit the actor was trained and exported at
         base["commit"] = made_by
-    e = {**base, **ev.model(row.name, out / "actor.onnx"),
+    e = {**base, **ev.model(row.name, out / "actor.onnx", report.get("teacher")),
          "episodes_trained": report["episodes_trained"], "wall_s": report["wall_s"],
          "updates": report.get("updates")}
     if report.get("teacher"):
@@ -433,11 +459,16 @@ def goal_lines(scenario: str, entries: dict, rows: list[Row]) -> list[str]:
         out.append(f"  vs `{REFERENCE}` on the same episodes: {p['diff']:+.1f} ± "
                    f"{p['diff_se']:.1f} per slot (ratio {p['ratio']:.3f}; goal < 1: "
                    f"{'met' if p['diff'] < 0 else 'missed'}).")
-    v = entries.get("voi+sa_lqr")
-    if v and v.get("J") is not None:
-        t = g.get("teacher")
-        out.append(f"  `voi+sa_lqr` (ours): {_num(v['J'], v['J_se'])}"
-                   + (f"; GCA-DRL was warm-started from `{t}+sa_lqr`." if t else "."))
+    ours = [f"`{n}` {_num(entries[n]['J'], entries[n].get('J_se'))}"
+            for n in ("voi+sa_lqr", "alt_aoi+sa_lqr")
+            if entries.get(n) and entries[n].get("J") is not None]
+    if ours:
+        out.append("  Our other heuristics: " + ", ".join(ours) + ".")
+    t, pt = g.get("teacher"), g.get("paired_vs_teacher")
+    if t:
+        out.append(f"  GCA-DRL was warm-started from `{t}+sa_lqr`"
+                   + (f"; against it on the same episodes {pt['diff']:+.1f} ± "
+                      f"{pt['diff_se']:.1f} per slot." if pt else "."))
     if g.get("selected_episode") is not None:
         out.append(f"  Exported actor: the one validated best at episode "
                    f"{g['selected_episode']} of {g['episodes_trained']} (validation J "

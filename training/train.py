@@ -49,7 +49,7 @@ from .policies import Actor, TwinCritic, com_shape
 VAL_EPISODE0 = 1_000_000  # validation episode ids (TRAIN purpose), disjoint from training ids
 STATS_EPISODE0 = 2_000_000  # normalisation statistics episodes
 SELECTION_EPISODE0 = 3_000_000  # teacher choice and model selection between runs
-TEACHERS = ("sa_aoi", "voi")
+TEACHERS = ("sa_aoi", "voi", "alt_aoi")
 F32_CLAMP = 1e15
 
 
@@ -135,11 +135,12 @@ def evaluate(policy, sc, episodes: int, seed: int, purpose: int = EVAL, episode0
             "episodes": episodes, "seed": seed, "per_episode": c}
 
 
-def choose_teacher(sc, loss_rates: dict, seed: int, episodes: int = 100) -> tuple[str, dict]:
-    """The heuristic (sa_aoi or voi, each + sa_lqr) with the lower J on held-out
+def choose_teacher(sc, loss_rates: dict, seed: int, episodes: int = 100,
+                   teachers=TrainConfig.teachers) -> tuple[str, dict]:
+    """The heuristic (sa_aoi, voi or alt_aoi, each + sa_lqr) with the lowest J on held-out
     TRAIN-purpose episodes (ids from SELECTION_EPISODE0) — never the EVAL seeds."""
     J = {t: evaluate(make_policy(f"{t}+sa_lqr", sc, loss_rates), sc, episodes, seed, TRAIN,
-                     SELECTION_EPISODE0)["J"] for t in TEACHERS}
+                     SELECTION_EPISODE0)["J"] for t in teachers}
     return min(J, key=J.get), J
 
 
@@ -172,7 +173,8 @@ class Trainer:
         self.teacher, self.teacher_choice = cfg.teacher, None
         if self.loss_rates and "sa_aoi" in self.loss_rates:
             if cfg.teacher == "auto":
-                self.teacher, self.teacher_choice = choose_teacher(sc, self.loss_rates, cfg.seed)
+                self.teacher, self.teacher_choice = choose_teacher(
+                    sc, self.loss_rates, cfg.seed, teachers=cfg.teachers)
             self.heuristic = make_policy(f"{self.teacher}+sa_lqr", sc, self.loss_rates)
         elif cfg.teacher == "auto":
             self.teacher = "sa_aoi"
@@ -191,6 +193,8 @@ class Trainer:
             control = "fixed"
         if cfg.algo == "td3_ctrl":
             control = {"gain": "gain"}.get(control, control)
+        if cfg.algo == "gca" and cfg.com_prior and self.teacher == "alt_aoi" and control == "gain":
+            control = "turns"  # the prior's actuator set is known in the graph: command for it
         self.actor = Actor(sc.K, sc.M, sc.N, sc.L, com=com, control_output=control,
                            cascade=cfg.cascade, layernorm=cfg.layernorm, hidden=cfg.hidden,
                            use_aoi=cfg.aoi, shared=cfg.algo == "single_td3",
@@ -202,7 +206,7 @@ class Trainer:
                                   sc.blocklength) if cfg.kappa_feature else None,
                            voi={"C": sc.C, "S": S_base, "V": sc.V, "B": B, "A": A, "R": R}
                            if cfg.voi_feature else None,
-                           com_prior={"voi": "voi", "sa_aoi": "aoi"}[self.teacher]
+                           com_prior={"voi": "voi", "sa_aoi": "aoi", "alt_aoi": "alt"}[self.teacher]
                            if cfg.com_prior and cfg.algo == "gca" else None)
         self.reward_mult = (cfg.reward_scale * (1 - beta) / st["c_ref"]) if cfg.scale_reward \
             else 1.0
@@ -312,6 +316,9 @@ class Trainer:
             if self.cfg.com_prior:  # the teacher's own weight, as the prior computes it
                 v = v + 1e-3
             return v / np.maximum(v.max(axis=1, keepdims=True), 1e-300)
+        if self.teacher == "alt_aoi" and self.heuristic is not None:
+            w = self.heuristic.scheduler.device_weights(obs.aoi)
+            return w / w.max(axis=1, keepdims=True)
         return embedding.sa_aoi_target(obs.aoi)
 
     def _act_heuristic(self, obs):
@@ -668,9 +675,11 @@ def parse_args(argv=None):
     p.add_argument("--batch-size", type=int)
     p.add_argument("--bc-episodes", type=int)
     p.add_argument("--bc-weight", type=float)
-    p.add_argument("--teacher", choices=["sa_aoi", "voi", "auto"],
+    p.add_argument("--teacher", choices=["sa_aoi", "voi", "alt_aoi", "auto"],
                    help="heuristic to warm-start from; auto: the better one on held-out "
                         "TRAIN-purpose episodes")
+    p.add_argument("--teachers", nargs="+", choices=["sa_aoi", "voi", "alt_aoi"],
+                   help="the heuristics --teacher auto chooses from (default: sa_aoi voi)")
     p.add_argument("--bc-pretrain-steps", type=int)
     p.add_argument("--bc-early-stop", type=int,
                    help="validate every so many cloning steps (and before them); keep the best")
@@ -709,6 +718,8 @@ def config_from_args(a) -> TrainConfig:
         v = getattr(a, name)
         if v is not None:
             kw[name] = v
+    if a.teachers:
+        kw["teachers"] = tuple(a.teachers)
     if a.algo == "td3_ctrl" and a.preset == "paper":
         kw.setdefault("layernorm", False)
         kw.setdefault("cascade", False)

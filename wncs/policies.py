@@ -28,11 +28,15 @@ from .scenario import Scenario
 SCHEDULERS = ("round_robin", "persistent", "aoi_greedy", "csi_greedy", "random")
 CONTROLLERS = ("lqr", "modified_lqr")
 BENCHMARKS = tuple(f"{s}+{c}" for c in CONTROLLERS for s in SCHEDULERS)
-REFERENCE = ("sa_aoi+sa_lqr", "voi+sa_lqr", "oracle")
+REFERENCE = ("sa_aoi+sa_lqr", "voi+sa_lqr", "alt_aoi+sa_lqr", "oracle")
 # Schedulers whose loss rates a loss-aware controller needs.
 LOSS_AWARE_SCHEDULERS = SCHEDULERS + ("sa_aoi",)
-# voi+sa_lqr is designed with sa_aoi's loss rates (its own depend on the controller).
-_LOSS_RATES_OF = {"voi": "sa_aoi"}
+# voi+sa_lqr and alt_aoi+sa_lqr are designed with sa_aoi's loss rates (their own depend on
+# the controller).
+_LOSS_RATES_OF = {"voi": "sa_aoi", "alt_aoi": "sa_aoi"}
+TURN_PRIORITY = 1e3
+"""alt_aoi: the weight an actuator that is owed a command adds to its AoI; it puts the
+actuator before every sensor whatever the sensors' AoI (AoI < 10³ in any episode)."""
 
 
 class PolicyError(ValueError):
@@ -247,10 +251,43 @@ class ValueOfInformation(Scheduler):
         return assign_batch(w, DROP_BELOW)
 
 
+class AlternatingAoI(Scheduler):
+    """Success-aware AoI with the actuators taking turns (ours).
+
+    MBGM on w_d·(1 − ε(γ_dl)), pairs of weight ≤ 1e-6 dropped, with
+    w_m = AoI_m + 1 for a sensor; for an actuator w_n = 10³ + AoI_n when its last
+    command was not acknowledged (AoI_n > 0) — it goes before every sensor — and
+    w_n = 0 when it was (AoI_n = 0): it waits one slot. Actuators therefore alternate,
+    and the set this slot schedules is, unless usable channels run out, exactly
+    :meth:`predicted_actuators` — a function of the AoI and the CSI alone. A controller
+    that cannot see the matching (the actor's control branch) can compute it and
+    command as the schedule-aware LQR does (docs/model.md).
+    """
+
+    name = "alt_aoi"
+
+    def device_weights(self, aoi):
+        """w (B, M+N): sensors AoI + 1; actuators 10³ + AoI when owed a command, else 0."""
+        a = np.asarray(aoi, dtype=np.float64)
+        M = self.sc.M
+        w = a + 1.0
+        w[:, M:] = np.where(a[:, M:] > 0, TURN_PRIORITY + a[:, M:], 0.0)
+        return w
+
+    def predicted_actuators(self, aoi, kappa):
+        """Actuators owed a command with a usable channel (κ > 0.5): (B, N) bool."""
+        M = self.sc.M
+        return (np.asarray(aoi)[:, M:] > 0) & (np.asarray(kappa)[:, M:].max(axis=2) > 0.5)
+
+    def schedule(self, obs):
+        w = self.device_weights(obs.aoi)[:, :, None] * success_weights(self.sc, obs.csi)
+        return assign_batch(w, DROP_BELOW)
+
+
 _SCHEDULERS = {
     cls.name: cls
     for cls in (RoundRobin, Persistent, AoIGreedy, CSIGreedy, RandomScheduler, SuccessAwareAoI,
-                ValueOfInformation)
+                ValueOfInformation, AlternatingAoI)
 }
 
 
@@ -342,7 +379,7 @@ def make_policy(name: str, scenario: Scenario, loss_rates: dict | None = None) -
             f"'oracle' (schedulers: {', '.join(SCHEDULERS)}; controllers: {', '.join(CONTROLLERS)})"
         )
     sched_name, ctrl_name = name.split("+", 1)
-    if name in ("sa_aoi+sa_lqr", "voi+sa_lqr"):
+    if name in ("sa_aoi+sa_lqr", "voi+sa_lqr", "alt_aoi+sa_lqr"):
         pass
     elif sched_name not in SCHEDULERS or ctrl_name not in CONTROLLERS:
         if ctrl_name in ("td3_ctrl",) or sched_name.startswith("td3") or name == "gca":
