@@ -385,6 +385,13 @@ def test_auto_teacher_is_the_better_heuristic_on_held_out_train_episodes(tmp_pat
     t3, J3 = choose_teacher(SC, lr, seed=0, episodes=8, teachers=TEACHERS)
     assert set(J3) == set(TEACHERS) and J3[t3] == min(J3.values())
     assert {k: J3[k] for k in J} == J  # the same held-out episodes for every candidate
+    # judged by the warm start: alt_aoi's is the heuristic itself, the others' are blind
+    from wncs.lqr import modified_lqr
+
+    F = modified_lqr(SC.A, SC.B, SC.Q, SC.R, SC.beta, lr["sa_aoi"]).F
+    tw, Jw = choose_teacher(SC, lr, seed=0, episodes=8, teachers=TEACHERS, F_blind=F)
+    assert Jw["alt_aoi"] == J3["alt_aoi"] and Jw[tw] == min(Jw.values())
+    assert Jw["sa_aoi"] != J3["sa_aoi"] and Jw["voi"] != J3["voi"]
     tr = Trainer(smoke_config(teacher="auto", com_prior=True, voi_feature=True, episodes=4,
                               bc_early_stop=10, eval_every=0), tmp_path, progress=False)
     assert tr.teacher in ("sa_aoi", "voi") and tr.actor.com_prior == \

@@ -36,7 +36,7 @@ from sim.calibrate import load_loss_rates
 from sim.env import EVAL, TRAIN, BatchedEnv, run_policy
 from sim.paths import scenario_path
 from wncs.lqr import SubsetGain, dlqr, modified_lqr
-from wncs.policies import make_policy, make_scheduler
+from wncs.policies import LinearController, Policy, make_policy, make_scheduler
 from wncs.scenario import load
 
 from . import embedding
@@ -135,12 +135,29 @@ def evaluate(policy, sc, episodes: int, seed: int, purpose: int = EVAL, episode0
             "episodes": episodes, "seed": seed, "per_episode": c}
 
 
+def warm_start(teacher: str, sc, loss_rates: dict, F_blind):
+    """What the prior-started actor does before any training, as a numpy policy: the
+    teacher's matching with the matching-blind gain −F x̂ of the ``gain`` output (sa_aoi,
+    voi), or alt_aoi+sa_lqr, which the ``turns`` output reproduces (it knows the set)."""
+    h = make_policy(f"{teacher}+sa_lqr", sc, loss_rates)
+    if teacher == "alt_aoi":
+        return h
+    return Policy(f"{teacher} warm start", sc, h.scheduler, LinearController(F_blind))
+
+
 def choose_teacher(sc, loss_rates: dict, seed: int, episodes: int = 100,
-                   teachers=TrainConfig.teachers) -> tuple[str, dict]:
-    """The heuristic (sa_aoi, voi or alt_aoi, each + sa_lqr) with the lowest J on held-out
-    TRAIN-purpose episodes (ids from SELECTION_EPISODE0) — never the EVAL seeds."""
-    J = {t: evaluate(make_policy(f"{t}+sa_lqr", sc, loss_rates), sc, episodes, seed, TRAIN,
-                     SELECTION_EPISODE0)["J"] for t in teachers}
+                   teachers=TrainConfig.teachers, F_blind=None) -> tuple[str, dict]:
+    """The teacher (sa_aoi, voi or alt_aoi) with the lowest J on held-out TRAIN-purpose
+    episodes (ids from SELECTION_EPISODE0) — never the EVAL seeds. Judged by the
+    heuristic itself (``<teacher>+sa_lqr``), or, given ``F_blind`` (the actor's base gain),
+    by its warm start (:func:`warm_start`): the control branch cannot see the matching,
+    which costs the sa_aoi and voi starts 5–15 % and the alt_aoi start nothing."""
+    def pol(t):
+        return (make_policy(f"{t}+sa_lqr", sc, loss_rates) if F_blind is None
+                else warm_start(t, sc, loss_rates, F_blind))
+
+    J = {t: evaluate(pol(t), sc, episodes, seed, TRAIN, SELECTION_EPISODE0)["J"]
+         for t in teachers}
     return min(J, key=J.get), J
 
 
@@ -172,9 +189,11 @@ class Trainer:
                 F_base, S_base = sol.F, sol.S
         self.teacher, self.teacher_choice = cfg.teacher, None
         if self.loss_rates and "sa_aoi" in self.loss_rates:
-            if cfg.teacher == "auto":
+            if cfg.teacher == "auto":  # judged by the warm start when it is the prior's
+                blind = F_base if cfg.com_prior and cfg.control_output == "gain" else None
                 self.teacher, self.teacher_choice = choose_teacher(
-                    sc, self.loss_rates, cfg.seed, teachers=cfg.teachers)
+                    sc, self.loss_rates, cfg.seed, teachers=cfg.teachers,
+                    F_blind=blind if "alt_aoi" in cfg.teachers else None)
             self.heuristic = make_policy(f"{self.teacher}+sa_lqr", sc, self.loss_rates)
         elif cfg.teacher == "auto":
             self.teacher = "sa_aoi"
@@ -499,8 +518,9 @@ class Trainer:
             log(f"resumed from {ck} at episode {self.round * cfg.n_envs}")
         rounds = math.ceil(cfg.episodes / cfg.n_envs)
         if self.teacher_choice:
+            what = "warm start" if "alt_aoi" in cfg.teachers and cfg.com_prior else "+sa_lqr"
             log(f"teacher {self.teacher} (held-out TRAIN episodes: " + ", ".join(
-                f"{t}+sa_lqr J {v:.2f}" for t, v in self.teacher_choice.items()) + ")")
+                f"{t} {what} J {v:.2f}" for t, v in self.teacher_choice.items()) + ")")
         log(f"stats {json.dumps({k: round(v, 4) for k, v in self.stats.items()})}; "
             f"reward multiplier {self.reward_mult:.3g}")
         bar = tqdm(total=rounds * cfg.n_envs, initial=self.round * cfg.n_envs, unit="ep",
