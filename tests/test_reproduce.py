@@ -19,9 +19,15 @@ def test_table2_plan_has_every_paper_row_the_ablations_and_the_references():
     assert set(TABLE2) <= set(names)
     for extra in ("gca_no_layernorm", "gca_no_partial_gradient", "gca_kappa_gain",
                   "gca_kappa_log_gain", "gca_kappa_none", "gca_no_cascade", "sa_aoi+sa_lqr",
-                  "oracle"):
+                  "voi+sa_lqr", "alt_aoi+sa_lqr", "oracle", "gca_v1"):
         assert extra in names
     assert {r.name for r in rp.table2_rows() if r.paper} == set(TABLE2)
+    # the ablations change the earlier GCA command, which they are shown beside (gca_v1)
+    rows = {r.name: r for r in rp.table2_rows()}
+    assert rows["gca_v1"].args == rp.GCA_V1 and rows["gca"].args == rp.GCA
+    for name, r in rows.items():
+        if name.startswith("gca_") and name != "gca_v1":
+            assert r.args[:len(rp.GCA_V1)] == rp.GCA_V1 and r.args != rp.GCA
 
 
 def test_table3_plan_covers_the_paper_rows_at_every_scale():
@@ -157,3 +163,24 @@ def test_reproduce_trains_evaluates_caches_and_resumes_nothing_twice(tmp_path, m
     (run / "actor.onnx").unlink()
     assert rp.reproduce(2, ["L5-N5-M5"], 1, False, None, runs, False, 1) == 0
     assert not (run / "actor.onnx").exists()
+
+
+def test_a_new_actor_is_shipped_only_when_it_beats_the_shipped_one(tmp_path, monkeypatch):
+    from sim.paths import MODELS
+    from wncs.scenario import load
+
+    sc = load(rp.scenario_path("L5-N5-M5"))
+    model = MODELS / "gca-L5-N5-M5.onnx"
+    monkeypatch.setattr(rp, "SHIP_EPISODES", 3)
+    same = rp.ship_check(sc, model, model)  # paired on the same episodes: exactly 0
+    assert same["diff"] == 0.0 and same["diff_se"] == 0.0 and same["episodes"] == 3
+    new, dst = tmp_path / "new.onnx", tmp_path / "shipped.onnx"
+    new.write_bytes(model.read_bytes())
+    assert rp.ship_actor(sc, new, dst) == {"shipped": True}  # nothing shipped yet
+    assert rp.ship_actor(sc, new, dst) == {"shipped": True}  # the same file: no check
+    dst.write_bytes(b"an older actor")
+    for diff, shipped in ((+1.0, False), (-1.0, True)):
+        monkeypatch.setattr(rp, "ship_check", lambda sc, a, b, d=diff: {"diff": d})
+        e = rp.ship_actor(sc, new, dst)
+        assert e["shipped"] is shipped and e["ship_check"] == {"diff": diff}
+        assert (dst.read_bytes() == new.read_bytes()) is shipped

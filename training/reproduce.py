@@ -32,6 +32,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
+from sim.env import TRAIN
 from sim.evaluate import evaluate, loss_rates_for, paired_ratio
 from sim.onnx_policy import OnnxPolicy
 from sim.paper import SCALES, TABLE2, TABLE3
@@ -378,12 +381,40 @@ def collect(ev: Evaluator, scenario: str, row: Row, out: Path, ship: bool) -> di
         e["selected_episode"] = report["best_val"]["episode"]
         e["selected_val_J"] = report["best_val"]["J"]
     if row.name == "gca" and ship:
-        dst = MODELS / f"gca-{scenario}.onnx"
-        if not dst.exists():
-            shutil.copyfile(out / "actor.onnx", dst)
-            print(f"[ship] {dst.relative_to(ROOT)}", flush=True)
-        e["shipped"] = dst.exists() and dst.read_bytes() == (out / "actor.onnx").read_bytes()
+        e.update(ship_actor(ev.sc, out / "actor.onnx", MODELS / f"gca-{scenario}.onnx"))
     return e
+
+
+def ship_actor(sc, new: Path, dst: Path) -> dict:
+    """Copy ``new`` to ``dst`` when nothing is shipped there, or when it beats the shipped
+    actor on the held-out TRAIN episodes of :func:`ship_check` (paired mean < 0)."""
+    e = {}
+    if dst.exists() and dst.read_bytes() != new.read_bytes():
+        e["ship_check"] = ship_check(sc, dst, new)
+        if e["ship_check"]["diff"] < 0:
+            dst.unlink()
+    if not dst.exists():
+        shutil.copyfile(new, dst)
+        print(f"[ship] {dst.name}", flush=True)
+    e["shipped"] = dst.read_bytes() == new.read_bytes()
+    return e
+
+
+SHIP_EPISODE0, SHIP_EPISODES = 3_001_000, 500
+"""Held-out TRAIN-purpose episodes that decide whether a new actor replaces the shipped one
+(no training run, teacher choice or validation uses them; never the EVAL seeds)."""
+
+
+def ship_check(sc, shipped: Path, new: Path) -> dict:
+    """The new actor's J minus the shipped one's on the same held-out TRAIN episodes."""
+    from .train import evaluate as evaluate_on
+
+    a, b = (evaluate_on(OnnxPolicy(p, sc), sc, SHIP_EPISODES, SEED, TRAIN, SHIP_EPISODE0)
+            for p in (shipped, new))
+    d = b["per_episode"] - a["per_episode"]
+    return {"episodes": SHIP_EPISODES, "episode0": SHIP_EPISODE0, "shipped_J": a["J"],
+            "new_J": b["J"], "diff": float(d.mean()),
+            "diff_se": float(d.std(ddof=1) / np.sqrt(d.size))}
 
 
 def shipped_gca(ev: Evaluator, scenario: str, row: Row) -> dict | None:
