@@ -179,8 +179,9 @@ def test_a_new_actor_is_shipped_only_when_it_beats_the_shipped_one(tmp_path, mon
     assert rp.ship_actor(sc, new, dst) == {"shipped": True}  # nothing shipped yet
     assert rp.ship_actor(sc, new, dst) == {"shipped": True}  # the same file: no check
     dst.write_bytes(b"an older actor")
-    for diff, shipped in ((+1.0, False), (-1.0, True)):
+    for diff, shipped in ((+1.0, False), (0.0, True)):
         monkeypatch.setattr(rp, "ship_check", lambda sc, a, b, d=diff: {"diff": d})
         e = rp.ship_actor(sc, new, dst)
         assert e["shipped"] is shipped and e["ship_check"] == {"diff": diff}
         assert (dst.read_bytes() == new.read_bytes()) is shipped
+        dst.write_bytes(b"an older actor")

@@ -386,12 +386,13 @@ def collect(ev: Evaluator, scenario: str, row: Row, out: Path, ship: bool) -> di
 
 
 def ship_actor(sc, new: Path, dst: Path) -> dict:
-    """Copy ``new`` to ``dst`` when nothing is shipped there, or when it beats the shipped
-    actor on the held-out TRAIN episodes of :func:`ship_check` (paired mean < 0)."""
+    """Copy ``new`` to ``dst`` when nothing is shipped there, or when it is at least as good
+    as the shipped actor on the held-out TRAIN episodes of :func:`ship_check` (paired mean
+    ≤ 0: a tie — the same decisions, other metadata — ships the table's own run)."""
     e = {}
     if dst.exists() and dst.read_bytes() != new.read_bytes():
         e["ship_check"] = ship_check(sc, dst, new)
-        if e["ship_check"]["diff"] < 0:
+        if e["ship_check"]["diff"] <= 0:
             dst.unlink()
     if not dst.exists():
         shutil.copyfile(new, dst)
