@@ -9,11 +9,13 @@
     asyncio client whose CPU time is reported beside;
 (d) the zenoh queryable ``wncs/{plant}/step`` round trip.
 
-The actor is a GCA-shaped network with random weights (two branches, hidden 300,
-200, 100 with LayerNorm, the cascade), written with the ``onnx`` helper API, so the
-figures hold for the shipped model's size without needing it.
+The actor is the shipped one (``models/gca-<scenario>.onnx``), or with
+``--actor synthetic`` a GCA-shaped network with random weights (two branches, hidden
+300, 200, 100 with LayerNorm, the cascade; no AoI or κ̂ inputs), written with the
+``onnx`` helper API.
 
-    python benchmarks/step_latency.py [--quick] [--out docs/results/step-latency.md]
+    python benchmarks/step_latency.py [--quick] [--actor shipped|synthetic]
+        [--out docs/results/step-latency.md]
 """
 
 from __future__ import annotations
@@ -113,7 +115,8 @@ def gca_shaped_actor(path: Path, sc, seed: int = 0) -> None:
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 9
     for k, v in {"knowledge": "success", "scenario_hash": sc.content_hash(),
-                 "scenario": sc.name, "note": "benchmark: random weights"}.items():
+                 "scenario": sc.name, "K": str(K), "M": str(sc.M), "N": str(N), "L": str(L),
+                 "note": "benchmark: random weights"}.items():
         p = model.metadata_props.add()
         p.key, p.value = k, v
     onnx.checker.check_model(model)
@@ -131,8 +134,11 @@ def csi_draw(rng, sc):
     return 10.0 ** rng.integers(-9, -1, size=(sc.D, sc.L))
 
 
-def outcome(reply: dict, rng) -> tuple[list, list]:
-    meas = [{"sensor": m, "value": float(rng.normal())}
+def outcome(reply: dict, rng, y=None) -> tuple[list, list]:
+    """Packets of the replied slot that arrive (80 %); values N(0, 1) around ``y``, when
+    given (y = C x̂: keeps a plant's estimate bounded however long it runs)."""
+    y = np.zeros(len(reply["sensor_channels"])) if y is None else y
+    meas = [{"sensor": m, "value": float(y[m] + rng.normal())}
             for m, c in enumerate(reply["sensor_channels"]) if c is not None and rng.random() < .8]
     acks = [n for n, c in enumerate(reply["actuator_channels"])
             if c is not None and rng.random() < .8]
@@ -142,9 +148,10 @@ def outcome(reply: dict, rng) -> tuple[list, list]:
 # --------------------------------------------------------------------------- (a) in-process
 
 
-def in_process(name: str, n: int, model_dir: Path) -> dict:
+def in_process(name: str, n: int, model_dir: Path, synthetic: bool = True) -> dict:
     sc = load(ROOT / "scenarios" / f"{name}.json")
-    gca_shaped_actor(model_dir / f"gca-{name}.onnx", sc)
+    if synthetic:
+        gca_shaped_actor(model_dir / f"gca-{name}.onnx", sc)
     plants = Plants(scenarios_dir=ROOT / "scenarios", models_dir=model_dir,
                     model_default="gca-{scenario}.onnx", loss_rates_file="none.json",
                     models=ModelStore(1), metrics=Metrics())
@@ -156,7 +163,10 @@ def in_process(name: str, n: int, model_dir: Path) -> dict:
     inside = []  # the step's own stage timings (reply timing_us)
     rep = None
     for s in range(n + 200):
-        meas, acks = outcome(rep, rng) if rep else ([], [])
+        if s % 100 == 0 and rep is not None:  # episodes of 100 slots, as in training: the
+            ctl.reset()  # measurements are not a plant's, so an estimate may drift away
+            rep = None
+        meas, acks = outcome(rep, rng, sc.C @ ctl.x_hat[0]) if rep else ([], [])
         raw = json.dumps({"slot": s, "csi": csi_draw(rng, sc).tolist(),
                           "measurements": meas, "acks": acks}).encode()
         t0 = time.perf_counter_ns()
@@ -378,8 +388,10 @@ def report(res: dict) -> str:
         "HTTP server: uvicorn with the "
         f"`{res['http_impl']}` HTTP implementation and the `{res['loop']}` event loop, one "
         "process. "
-        "The actor is GCA-shaped (hidden 300, 200, 100, LayerNorm, the cascade) with random "
-        "weights; onnxruntime with one intra-op thread.",
+        + ("The actor is GCA-shaped (hidden 300, 200, 100, LayerNorm, the cascade) with "
+           "random weights" if res.get("actor") == "synthetic" else
+           "The actors are the shipped `models/gca-<scenario>.onnx`")
+        + "; onnxruntime with one intra-op thread.",
         "",
         "## (a) In-process step (µs)",
         "",
@@ -441,6 +453,8 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, help="also write the raw figures here")
     p.add_argument("--skip-zenoh", action="store_true")
     p.add_argument("--note", action="append", default=[], help="a line for the Notes section")
+    p.add_argument("--actor", choices=["shipped", "synthetic"], default="shipped",
+                   help="the shipped models/gca-<scenario>.onnx, or a random GCA-shaped one")
     a = p.parse_args(argv)
     n = 500 if a.quick else 3000
     res = {
@@ -450,12 +464,13 @@ def main(argv=None) -> int:
         "load": " ".join(f"{x:.2f}" for x in os.getloadavg()),
         "http_impl": "httptools" if _has("httptools") else "h11",
         "loop": "uvloop" if _has("uvloop") else "asyncio",
-        "inproc": [], "notes": [f"- {n}" for n in a.note],
+        "inproc": [], "notes": [f"- {n}" for n in a.note], "actor": a.actor,
     }
+    synthetic = a.actor == "synthetic"
     with tempfile.TemporaryDirectory() as tmp:
-        model_dir = Path(tmp)
+        model_dir = Path(tmp) if synthetic else ROOT / "models"
         for name in ("L5-N5-M5", "L20-N20-M20"):
-            res["inproc"].append(in_process(name, n, model_dir))
+            res["inproc"].append(in_process(name, n, model_dir, synthetic))
             print(res["inproc"][-1], flush=True)
         sc = load(ROOT / "scenarios" / "L5-N5-M5.json")
         port = free_port()
