@@ -114,15 +114,17 @@ def test_sa_aoi_target_reproduces_the_heuristic_matching():
 
 
 def test_baseline_mappings_known_answers():
+    from wncs import mappings
+
     w = np.array([[[0.9, 0.2], [0.8, 0.6], [0.1, 0.4]]])
-    np.testing.assert_array_equal(embedding.thresh_assign(w)[0],
+    np.testing.assert_array_equal(mappings.threshold_mapping(w)[0],
                                   [[True, False], [False, True], [False, False]])
     # channel 0 → device ⌊0.5·4⌋−1 = 1, channel 1 → ⌊0.55·4⌋−1 = 1 taken → idle
-    np.testing.assert_array_equal(embedding.round_assign(np.array([[0.5, 0.55]]), 3)[0],
+    np.testing.assert_array_equal(mappings.rounded_mapping(np.array([[0.5, 0.55]]), 3)[0],
                                   [[False, False], [True, False], [False, False]])
     p = np.array([[0.1, 0.9, 0.5]])
     csi = np.array([[[1e-3, 1e-5], [1e-2, 1e-1], [1e-4, 1e-6]]])
-    np.testing.assert_array_equal(embedding.prio_assign(p, csi)[0],
+    np.testing.assert_array_equal(mappings.priority_allocation(p, csi)[0],
                                   [[False, False], [False, True], [True, False]])
 
 

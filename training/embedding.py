@@ -1,9 +1,9 @@
-"""Knowledge-assisted embedding and the action mappings of the DRL baselines (SPEC §3).
+"""Knowledge-assisted embedding for the training loop, and the sa_aoi cloning target.
 
 Turns an actor's scheduling output into a channel assignment D (B, M+N, L); the
-mappings live in :mod:`wncs.mappings` (shared with the simulator and the
-service) and are re-exported here under the names the training loop uses,
-beside the behaviour-cloning target of the sa_aoi teacher. No torch.
+mappings themselves live in :mod:`wncs.mappings` (shared with the simulator and the
+service, which also holds the DRL baselines' priority, threshold and rounded-off
+mappings). No torch.
 
 - gca: weights a_com ⊙ κ(G) in float64, then max-weight matching (MBGM), matched
   pairs with weight ≤ 1e-6 dropped; κ = success probability 1 − ε(γ) (default),
@@ -18,12 +18,8 @@ from __future__ import annotations
 import numpy as np
 
 from wncs.mappings import KNOWLEDGE, assign, gca_assign, knowledge
-from wncs.mappings import priority_allocation as prio_assign
-from wncs.mappings import rounded_mapping as round_assign
-from wncs.mappings import threshold_mapping as thresh_assign
 
-__all__ = ["KNOWLEDGE", "assign", "gca_assign", "kappa", "prio_assign", "round_assign",
-           "sa_aoi_target", "thresh_assign"]
+__all__ = ["KNOWLEDGE", "assign", "gca_assign", "kappa", "sa_aoi_target"]
 
 
 def kappa(scenario, csi, kind: str = "success"):

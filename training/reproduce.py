@@ -42,6 +42,8 @@ from sim.paths import MODELS, RESULTS, ROOT, scenario_path
 from wncs.scenario import load
 
 from .export import git_commit
+from .train import config_from_args, parse_args
+from .train import evaluate as evaluate_on
 
 EPISODES, SEED = 100, 0  # SPEC §2 evaluation
 REFERENCE = "sa_aoi+sa_lqr"
@@ -88,6 +90,10 @@ class Row:
     def command(self, scenario: str) -> list[str]:
         return ["python", "-m", "training.train", "--scenario", f"scenarios/{scenario}.json",
                 *self.args, "--episodes", str(self.episodes), "--seed", "0"]
+
+    def config(self, scenario: str, out: str = "x"):
+        """The TrainConfig its command makes (the row's identity, field by field)."""
+        return config_from_args(parse_args(self.command(scenario)[3:] + ["--out", str(out)]))
 
     def key(self, scenario: str) -> str:
         return hashlib.sha256(" ".join(self.command(scenario)).encode()).hexdigest()[:8]
@@ -314,9 +320,7 @@ def run_state(out: Path, row: Row, scenario: str) -> str:
     if in_use(out):
         return "running"
     if (out / "config.json").exists():
-        from .train import config_from_args, parse_args
-
-        want = config_from_args(parse_args(row.command(scenario)[3:] + ["--out", str(out)]))
+        want = row.config(scenario, out)
         have = json.loads((out / "config.json").read_text())
         if not same_config(have, want.to_dict()):
             return "foreign"
@@ -408,8 +412,6 @@ SHIP_EPISODE0, SHIP_EPISODES = 3_001_000, 500
 
 def ship_check(sc, shipped: Path, new: Path) -> dict:
     """The new actor's J minus the shipped one's on the same held-out TRAIN episodes."""
-    from .train import evaluate as evaluate_on
-
     a, b = (evaluate_on(OnnxPolicy(p, sc), sc, SHIP_EPISODES, SEED, TRAIN, SHIP_EPISODE0)
             for p in (shipped, new))
     d = b["per_episode"] - a["per_episode"]
@@ -425,9 +427,7 @@ def shipped_gca(ev: Evaluator, scenario: str, row: Row) -> dict | None:
         return None
     pol = OnnxPolicy(path, ev.sc)
     cfg = json.loads(pol.meta.get("config", "{}"))
-    from .train import config_from_args, parse_args
-
-    want = config_from_args(parse_args(row.command(scenario)[3:] + ["--out", "x"])).to_dict()
+    want = row.config(scenario).to_dict()
     if not same_config(cfg, want, skip=("threads", "episodes")):
         return None
     wall = pol.meta.get("wall_s")
