@@ -131,10 +131,13 @@ def test_rendering_shows_missing_diverged_and_not_converged_rows():
         "gca": _entry(100.0, episodes_trained=3000, wall_s=600.0),
         "random+td3_ctrl": {"J": None, "status": "diverged", "episodes_trained": 576,
                             "last_running_J": 1e25, "command": "python -m training.train …"},
-        "persistent+modified_lqr": {"J": None, "status": "not converged"}}}
+        "persistent+modified_lqr": {"J": None, "status": "not converged"},
+        "td3_prio+lqr": _entry(6.4e9, episodes_trained=1504, wall_s=60.0),
+        "aoi_greedy+lqr": _entry(2e6)}}  # a heuristic's blow-ups are not a training's
     md = rp.render_table2(store)
     assert "diverged (episode 576)" in md and "not converged" in md and "not run yet" in md
     assert "3000 ep, 10.0 min" in md and "858.6" in md
+    assert md.count(" ‡ |") == 1 and "6.4e+09 ± 1 ‡" in md and rp.BLEW_UP_NOTE in md
     md3 = rp.render_table3(store)
     assert md3.count("\n| `") == 2 * len(rp.table3_rows()) - sum(
         not r.trained for r in rp.table3_rows())

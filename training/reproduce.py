@@ -460,7 +460,16 @@ def _cell(e: dict | None) -> str:
         return "not converged"
     if st == "diverged":
         return f"diverged (episode {e['episodes_trained']})"
-    return _num(e["J"], e.get("J_se"))
+    mark = " ‡" if e.get("episodes_trained") and e["J"] >= BLEW_UP else ""
+    return _num(e["J"], e.get("J_se")) + mark
+
+
+BLEW_UP = 1e6
+"""A trained row at or above this J per slot is marked ‡ (blew up: not converged)."""
+BLEW_UP_NOTE = ("‡ a trained row at or above 1e6 per slot: it did not converge — its training "
+                "curve (docs/results/curves/) rises or oscillates by orders of magnitude, and "
+                "no loss became non-finite, so the divergence guard did not stop it; the "
+                "paper reports its own non-converging rows in the same way.")
 
 
 def best_other(entries: dict, rows: list[Row]) -> tuple[str, dict] | None:
@@ -544,7 +553,7 @@ def render_table2(store: dict) -> str:
             (f"{p['diff']:+.3g}" if p else "")
         lines.append(f"| `{r.name}` {r.label} | {paper} | {_cell(e)} | {parts} | {vs} | "
                      f"{_budget(e)} |")
-    lines += ["", "## Goals", "", *goal_lines(sc, entries, rows), ""]
+    lines += ["", BLEW_UP_NOTE, "", "## Goals", "", *goal_lines(sc, entries, rows), ""]
     lines += _diverged_notes({sc: entries}, rows)
     return "\n".join(lines) + "\n"
 
@@ -565,7 +574,7 @@ def render_table3(store: dict) -> str:
                 c += f" ({_num(TABLE3[r.name][i])})"
             cells.append(c)
         lines.append(f"| `{r.name}` | " + " | ".join(cells) + " |")
-    lines += ["", "Training budgets (episodes, wall time):", "",
+    lines += ["", BLEW_UP_NOTE, "", "Training budgets (episodes, wall time):", "",
               "| row | " + " | ".join(SCALES) + " |", "|---|" + "---|" * len(SCALES)]
     for r in rows:
         if r.trained:
