@@ -468,8 +468,8 @@ BLEW_UP = 1e6
 """A trained row at or above this J per slot is marked ‡ (blew up: not converged)."""
 BLEW_UP_NOTE = ("‡ a trained row at or above 1e6 per slot: it did not converge — its training "
                 "curve (docs/results/curves/) rises or oscillates by orders of magnitude, and "
-                "no loss became non-finite, so the divergence guard did not stop it; the "
-                "paper reports its own non-converging rows in the same way.")
+                "no loss became non-finite, so the divergence guard did not stop it (the "
+                "paper writes 'not converge' for such rows).")
 
 
 def best_other(entries: dict, rows: list[Row]) -> tuple[str, dict] | None:
