@@ -190,10 +190,12 @@ class Trainer:
         self.teacher, self.teacher_choice = cfg.teacher, None
         if self.loss_rates and "sa_aoi" in self.loss_rates:
             if cfg.teacher == "auto":  # judged by the warm start when it is the prior's
-                blind = F_base if cfg.com_prior and cfg.control_output == "gain" else None
+                by_start = cfg.com_prior and cfg.control_output == "gain" \
+                    and "alt_aoi" in cfg.teachers
+                self.teacher_basis = " warm start" if by_start else "+sa_lqr"
                 self.teacher, self.teacher_choice = choose_teacher(
                     sc, self.loss_rates, cfg.seed, teachers=cfg.teachers,
-                    F_blind=blind if "alt_aoi" in cfg.teachers else None)
+                    F_blind=F_base if by_start else None)
             self.heuristic = make_policy(f"{self.teacher}+sa_lqr", sc, self.loss_rates)
         elif cfg.teacher == "auto":
             self.teacher = "sa_aoi"
@@ -518,9 +520,9 @@ class Trainer:
             log(f"resumed from {ck} at episode {self.round * cfg.n_envs}")
         rounds = math.ceil(cfg.episodes / cfg.n_envs)
         if self.teacher_choice:
-            what = "warm start" if "alt_aoi" in cfg.teachers and cfg.com_prior else "+sa_lqr"
             log(f"teacher {self.teacher} (held-out TRAIN episodes: " + ", ".join(
-                f"{t} {what} J {v:.2f}" for t, v in self.teacher_choice.items()) + ")")
+                f"{t}{self.teacher_basis} J {v:.2f}" for t, v in self.teacher_choice.items())
+                + ")")
         log(f"stats {json.dumps({k: round(v, 4) for k, v in self.stats.items()})}; "
             f"reward multiplier {self.reward_mult:.3g}")
         bar = tqdm(total=rounds * cfg.n_envs, initial=self.round * cfg.n_envs, unit="ep",
