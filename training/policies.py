@@ -298,18 +298,14 @@ class Actor(nn.Module):
         if co == "gain":
             Fs = self.F + self.g_scale * torch.tanh(h.reshape(-1, self.N, self.K))
             return -torch.einsum("bnk,bk->bn", Fs, x_hat)
-        if co == "subset":
+        if co in ("subset", "turns"):  # sa_lqr over a (predicted) set, plus a gain residual
             N, K = self.N, self.K
-            self.sched_logits = h[:, :N]
-            p = torch.sigmoid(h[:, :N])
-            G = _masked_system(self.Gs, p)
-            z = _cg(G, p * (x_hat @ self.Hs.T), N + 2)
-            dF = self.g_scale * torch.tanh(h[:, N:].reshape(-1, N, K))
-            return -z - torch.einsum("bnk,bk->bn", dF, x_hat)
-        if co == "turns":
-            N, K = self.N, self.K
-            G = _masked_system(self.Gs, mask)
-            z = _cg(G, mask * (x_hat @ self.Hs.T), N + 2)
+            if co == "subset":
+                self.sched_logits = h[:, :N]
+                p, h = torch.sigmoid(h[:, :N]), h[:, N:]
+            else:
+                p = mask
+            z = _cg(_masked_system(self.Gs, p), p * (x_hat @ self.Hs.T), N + 2)
             dF = self.g_scale * torch.tanh(h.reshape(-1, N, K))
             return -z - torch.einsum("bnk,bk->bn", dF, x_hat)
         return -x_hat @ self.F.T  # fixed
