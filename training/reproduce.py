@@ -469,7 +469,9 @@ BLEW_UP = 1e6
 BLEW_UP_NOTE = ("‡ a trained row at or above 1e6 per slot: it did not converge — its training "
                 "curve (docs/results/curves/) rises or oscillates by orders of magnitude, and "
                 "no loss became non-finite, so the divergence guard did not stop it (the "
-                "paper writes 'not converge' for such rows).")
+                "paper writes 'not converge' for such rows). Tried: the paper preset (its "
+                "Table I hyperparameters; LayerNorm in Table III) for the episodes shown; each "
+                "row's command is in the table's JSON.")
 
 
 def best_other(entries: dict, rows: list[Row]) -> tuple[str, dict] | None:
