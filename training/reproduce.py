@@ -470,7 +470,8 @@ BLEW_UP_NOTE = ("‡ a trained row at or above 1e6 per slot: it did not converge
                 "curve (docs/results/curves/) rises or oscillates by orders of magnitude, and "
                 "no loss became non-finite, so the divergence guard did not stop it (the "
                 "paper writes 'not converge' for such rows). Tried: the paper preset (its "
-                "Table I hyperparameters; LayerNorm in Table III) for the episodes shown; each "
+                "Table I hyperparameters; LayerNorm except in Table II's vanilla-TD3 rows) for "
+                "the episodes shown; each "
                 "row's command is in the table's JSON.")
 
 
