@@ -14,6 +14,7 @@ ALGOS = ("gca", "td3_ctrl", "td3_prio", "single_td3")
 KNOWLEDGE = ("success", "gain", "log-gain", "none")
 CONTROL_OUTPUTS = ("linear", "tanh", "residual", "gain", "subset", "fixed", "turns")
 MAPPINGS = ("round", "thresh", "prio")
+TEACHERS = ("sa_aoi", "voi", "alt_aoi")  # each + sa_lqr; --teacher may also be auto
 
 
 @dataclass
@@ -161,9 +162,9 @@ class TrainConfig:
                                      ("mapping", self.mapping, MAPPINGS)):
             if value not in allowed:
                 raise ValueError(f"{name} '{value}' unknown (choose from {', '.join(allowed)})")
-        for t in (self.teacher, *self.teachers):
-            if t not in ("sa_aoi", "voi", "alt_aoi", "auto") or (t == "auto" and t != self.teacher):
-                raise ValueError(f"teacher '{t}' unknown (sa_aoi, voi, alt_aoi; or auto)")
+        for t in ((self.teacher,) if self.teacher != "auto" else ()) + tuple(self.teachers):
+            if t not in TEACHERS:
+                raise ValueError(f"teacher '{t}' unknown ({', '.join(TEACHERS)}; or auto)")
         if self.controller not in ("td3", "lqr", "modified_lqr"):
             raise ValueError(f"controller '{self.controller}' unknown (td3, lqr, modified_lqr)")
         if self.episodes < 1 or self.n_envs < 1:

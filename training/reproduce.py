@@ -41,6 +41,7 @@ from sim.paper import SCALES, TABLE2, TABLE3
 from sim.paths import MODELS, RESULTS, ROOT, scenario_path
 from wncs.scenario import load
 
+from .config import TrainConfig
 from .export import git_commit
 from .train import config_from_args, parse_args
 from .train import evaluate as evaluate_on
@@ -292,8 +293,6 @@ def run_dir(root: Path, scenario: str, row: Row) -> Path:
 
 def same_config(have: dict, want: dict, skip=("threads",)) -> bool:
     """Equal configurations; a field the stored one predates counts at its default."""
-    from .config import TrainConfig
-
     default = TrainConfig().to_dict()
     return all(have.get(k, default.get(k)) == v for k, v in want.items() if k not in skip)
 

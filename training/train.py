@@ -42,14 +42,13 @@ from wncs.scenario import load
 from . import embedding
 from .algorithm import TD3, DivergedError
 from .buffers import ReplayBuffer
-from .config import CONTROL_OUTPUTS, TrainConfig, improved, paper_faithful
+from .config import CONTROL_OUTPUTS, TEACHERS, TrainConfig, improved, paper_faithful
 from .export import export_actor
 from .policies import Actor, TwinCritic, com_shape
 
 VAL_EPISODE0 = 1_000_000  # validation episode ids (TRAIN purpose), disjoint from training ids
 STATS_EPISODE0 = 2_000_000  # normalisation statistics episodes
 SELECTION_EPISODE0 = 3_000_000  # teacher choice and model selection between runs
-TEACHERS = ("sa_aoi", "voi", "alt_aoi")
 F32_CLAMP = 1e15
 
 
@@ -697,10 +696,10 @@ def parse_args(argv=None):
     p.add_argument("--batch-size", type=int)
     p.add_argument("--bc-episodes", type=int)
     p.add_argument("--bc-weight", type=float)
-    p.add_argument("--teacher", choices=["sa_aoi", "voi", "alt_aoi", "auto"],
+    p.add_argument("--teacher", choices=[*TEACHERS, "auto"],
                    help="heuristic to warm-start from; auto: the better one on held-out "
                         "TRAIN-purpose episodes")
-    p.add_argument("--teachers", nargs="+", choices=["sa_aoi", "voi", "alt_aoi"],
+    p.add_argument("--teachers", nargs="+", choices=list(TEACHERS),
                    help="the heuristics --teacher auto chooses from (default: sa_aoi voi)")
     p.add_argument("--bc-pretrain-steps", type=int)
     p.add_argument("--bc-early-stop", type=int,

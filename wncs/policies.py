@@ -379,7 +379,7 @@ def make_policy(name: str, scenario: Scenario, loss_rates: dict | None = None) -
             f"'oracle' (schedulers: {', '.join(SCHEDULERS)}; controllers: {', '.join(CONTROLLERS)})"
         )
     sched_name, ctrl_name = name.split("+", 1)
-    if name in ("sa_aoi+sa_lqr", "voi+sa_lqr", "alt_aoi+sa_lqr"):
+    if name in REFERENCE:  # the schedule-aware references (oracle was handled above)
         pass
     elif sched_name not in SCHEDULERS or ctrl_name not in CONTROLLERS:
         if ctrl_name in ("td3_ctrl",) or sched_name.startswith("td3") or name == "gca":
