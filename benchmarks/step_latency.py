@@ -383,7 +383,8 @@ def report(res: dict) -> str:
         "# Step latency",
         "",
         f"Measured {res['when']} by `python benchmarks/step_latency.py"
-        f"{' --quick' if res['quick'] else ''}` on {res['machine']}"
+        f"{' --quick' if res['quick'] else ''}"
+        f"{' --actor synthetic' if res.get('actor') == 'synthetic' else ''}` on {res['machine']}"
         f" (load average before the run: {res['load']}; other jobs shared the CPUs). "
         "HTTP server: uvicorn with the "
         f"`{res['http_impl']}` HTTP implementation and the `{res['loop']}` event loop, one "
