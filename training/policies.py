@@ -139,7 +139,8 @@ class Actor(nn.Module):
         matching will schedule, p ∈ (0, 1)^N, and u = −G(p)⁻¹ (p ⊙ H x̂) − (g_scale ⊙
         tanh(H_res)) x̂ with G(p) = diag(p) Gs diag(p) + diag(1 − p), Gs = R + β BᵀSB,
         H = β BᵀSA — at binary p exactly sa_lqr over the predicted set, solved in
-        the graph by unrolled conjugate gradients (ONNX has no linear solve);
+        the graph by a Newton–Schulz inverse (ONNX has no linear solve; see
+        :func:`solve_plan`);
         ``turns`` (with the ``alt`` prior) the same solve over the actuators alt_aoi
         schedules, which the graph computes exactly from the AoI and κ̂ (owed a
         command and a channel with κ̂ > 0.5), plus the gain residual of ``gain``.
@@ -200,6 +201,12 @@ class Actor(nn.Module):
             self.register_buffer("Hs", torch.as_tensor(subset[1], dtype=torch.float32))
         elif control_output == "subset":
             raise ValueError("control_output 'subset' needs subset=(Gs, H)")
+        # constants of the graph's solve, fixed by Gs here (a state_dict carries the same Gs);
+        # I as a buffer is a graph constant, torch.eye(n) in forward an EyeLike at run time
+        self.register_buffer("eye_n", torch.eye(N), persistent=False)
+        self.solve_c, self.solve_iters = (
+            solve_plan(subset[0], binary=control_output == "turns")
+            if control_output in ("subset", "turns") else (0.0, 0))
         self.sched_logits = None  # last predicted schedule logits (subset), for the aux loss
         n_ctrl = {"gain": N * K, "turns": N * K, "fixed": 0,
                   "subset": N + N * K}.get(control_output, N)
@@ -305,34 +312,71 @@ class Actor(nn.Module):
                 p, h = torch.sigmoid(h[:, :N]), h[:, N:]
             else:
                 p = mask
-            z = _cg(_masked_system(self.Gs, p), p * (x_hat @ self.Hs.T), N + 2)
+            z = newton_schulz_solve(_masked_system(self.Gs, p, self.eye_n),
+                                    p * (x_hat @ self.Hs.T), self.solve_c, self.solve_iters,
+                                    self.eye_n)
             dF = self.g_scale * torch.tanh(h.reshape(-1, N, K))
             return -z - torch.einsum("bnk,bk->bn", dF, x_hat)
         return -x_hat @ self.F.T  # fixed
 
 
-def _masked_system(Gs, p):
+def _masked_system(Gs, p, eye=None):
     """diag(p) Gs diag(p) + diag(1 − p) (B, N, N): at binary p the subset's system, identity
     rows elsewhere (wncs.lqr.SubsetGain); no diag_embed, which ONNX opset 17 lacks."""
-    eye = torch.eye(Gs.shape[0], dtype=p.dtype)
+    eye = torch.eye(Gs.shape[0], dtype=p.dtype) if eye is None else eye
     return p[:, :, None] * Gs[None] * p[:, None, :] + (1.0 - p)[:, :, None] * eye[None]
 
 
-def _cg(G, b, iters: int):
-    """Solve G z = b for SPD G (B, N, N) by ``iters`` unrolled conjugate-gradient steps."""
-    z = torch.zeros_like(b)
-    r = b
-    d = r
-    rr = (r * r).sum(1, keepdim=True)
-    for _ in range(iters):
-        Gd = torch.einsum("bij,bj->bi", G, d)
-        alpha = rr / ((d * Gd).sum(1, keepdim=True) + 1e-30)
-        z = z + alpha * d
-        r = r - alpha * Gd
-        rr_new = (r * r).sum(1, keepdim=True)
-        d = r + (rr_new / (rr + 1e-30)) * d
-        rr = rr_new
-    return z
+def masked_spectrum(Gs, binary: bool) -> tuple[float, float]:
+    """Bounds [lo, hi] on the eigenvalues of M(p) = diag(p) Gs diag(p) + diag(1 − p).
+
+    xᵀMx = (Dx)ᵀ Gs (Dx) + Σ (1 − pᵢ) xᵢ², D = diag(p), so with λ₋, λ₊ the extreme
+    eigenvalues of Gs, Σ (λ₋ pᵢ² + 1 − pᵢ) xᵢ² ≤ xᵀMx ≤ Σ (λ₊ pᵢ² + 1 − pᵢ) xᵢ².
+    Upper: λ₊p² + 1 − p is convex in p, so at most max(1, λ₊) on [0, 1]. Lower, for
+    p ∈ [0, 1] (``subset``): λ₋p² + 1 − p is smallest at p = 1/(2λ₋) when λ₋ ≥ 1/2,
+    giving 1 − 1/(4λ₋) ≥ 1/2, else at p = 1, giving λ₋ > 0 (Gs = R + β BᵀSB ≻ 0).
+    For binary p (``turns``) M is Gs over the set and identity elsewhere, so by
+    interlacing lo = min(1, λ₋).
+    """
+    ev = np.linalg.eigvalsh(np.asarray(Gs, dtype=np.float64))
+    lam_min, lam_max = float(ev[0]), float(ev[-1])
+    if not lam_min > 0.0:
+        raise ValueError(f"Gs must be positive definite (smallest eigenvalue {lam_min:.3g}); "
+                         f"check that R is positive definite")
+    hi = max(1.0, lam_max)
+    if binary:
+        lo = min(1.0, lam_min)
+    else:
+        lo = 1.0 - 0.25 / lam_min if lam_min >= 0.5 else lam_min
+    return lo, hi
+
+
+def solve_plan(Gs, binary: bool, tol: float = 1e-7) -> tuple[float, int]:
+    """(c, iterations) of :func:`newton_schulz_solve` for the masked system of ``Gs``.
+
+    From X₀ = c I, c = 2/(lo + hi), the residual I − X_k M is (I − X₀M)^(2^k), whose
+    norm is at most ρ^(2^k), ρ = (κ − 1)/(κ + 1), κ = hi/lo: the fewest k with
+    ρ^(2^k) ≤ ``tol``, plus one step for float32 rounding.
+    """
+    lo, hi = masked_spectrum(Gs, binary)
+    rho = (hi - lo) / (hi + lo)
+    k = 0 if rho <= tol else math.ceil(math.log2(math.log(tol) / math.log(rho)))
+    return 2.0 / (lo + hi), max(k, 1) + 1
+
+
+def newton_schulz_solve(M, b, c: float, iters: int, eye=None):
+    """z = M⁻¹ b for SPD M (B, N, N) by ``iters`` Newton–Schulz steps (3 ONNX nodes each).
+
+    ONNX has no linear solve; an unrolled conjugate gradient needs N + 2 steps of
+    ~15 nodes, this converges quadratically from X₀ = c I (see :func:`solve_plan`).
+    """
+    eye = torch.eye(M.shape[-1], dtype=M.dtype) if eye is None else eye
+    # X₁ = X₀ (2I − M X₀) = 2c I − c² M
+    X = (2.0 * c) * eye - (c * c) * M
+    for _ in range(iters - 1):
+        # X ← X (2I − M X)
+        X = X @ (2.0 * eye - M @ X)
+    return (X @ b.unsqueeze(-1)).squeeze(-1)
 
 
 class TwinCritic(nn.Module):

@@ -1,0 +1,395 @@
+"""Re-export a shipped actor with the current graph code, without retraining.
+
+``python -m training.reexport MODEL.onnx --out NEW.onnx [--episodes 16] [--rtol 1e-4]
+[--measure]``
+
+A shipped model's run directory and checkpoint may be gone; its ONNX file still holds
+the training config (metadata ``config``) and the trained parameters (initializers
+``actor.…``). The actor is rebuilt as :class:`training.train.Trainer` builds it —
+buffers (F, Gs, H, the VoI matrices, g_scale) from the scenario and its stored loss
+rates, the input scales and the teacher from the model — the parameters are loaded,
+and it is exported with :func:`training.export.export_actor`, every metadata key kept
+and ``reexported_from_sha256``, ``reexport_git_commit`` and ``solver`` added.
+Nothing is written unless the rebuilt actor, and then the new file, reproduce the old
+graph on states of the old model's own rollouts and on random states: a_com and
+a_ctrl within ``rtol`` and, for the ``turns`` output, the same actuator mask.
+``--measure`` then prints node counts, batch-1 latencies and the SPEC §2 J of both.
+It must not change a trained parameter.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import onnx
+import torch
+from onnx import numpy_helper
+
+from sim.calibrate import load_loss_rates
+from sim.env import EVAL, BatchedEnv, run_policy
+from sim.onnx_policy import INPUTS, OnnxPolicy
+from sim.paths import scenario_path
+from wncs.lqr import SubsetGain, dlqr, modified_lqr
+from wncs.modelmeta import check_model_metadata
+from wncs.policies import Observation
+from wncs.scenario import load
+
+from .config import TrainConfig
+from .export import export_actor, git_commit
+from .policies import Actor, com_shape
+
+MASK = "turn_mask"  # the extra graph output of :func:`with_mask_output`
+
+
+class ReexportError(ValueError):
+    """The model cannot be rebuilt faithfully; nothing was written."""
+
+
+def sha256(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def named_arrays(model: onnx.ModelProto) -> dict:
+    """Initializers by name, with the names the exporter aliased by Identity nodes
+    (parameters of equal value share one initializer)."""
+    arrays = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    for node in model.graph.node:
+        if node.op_type == "Identity" and node.input[0] in arrays:
+            arrays[node.output[0]] = arrays[node.input[0]]
+    return arrays
+
+
+def build_actor(cfg: TrainConfig, sc, meta: dict, arrays: dict) -> Actor:
+    """The untrained actor exactly as :class:`training.train.Trainer` constructs it.
+
+    The teacher comes from the model's metadata (``auto`` chose it on episodes that are
+    not rerun here) and the normalisation statistics from its initializers (they come
+    from a heuristic run, stored in the graph); everything else from the scenario.
+    """
+    A, B, Q, R, beta = sc.A, sc.B, sc.Q, sc.R, sc.beta
+    loss_rates = load_loss_rates(sc)
+    F_lqr, S_lqr = dlqr(A, B, Q, R, beta)
+    sched_for_rates = cfg.scheduler if cfg.algo == "td3_ctrl" else "sa_aoi"
+    F_base, S_base = F_lqr, S_lqr
+    if loss_rates and sched_for_rates in loss_rates:
+        sol = modified_lqr(A, B, Q, R, beta, loss_rates[sched_for_rates])
+        if sol.converged:
+            F_base, S_base = sol.F, sol.S
+    has_heuristic = bool(loss_rates and "sa_aoi" in loss_rates)
+    teacher = meta.get("teacher") or ("sa_aoi" if cfg.teacher == "auto" else cfg.teacher)
+    if has_heuristic and cfg.teacher != "auto" and teacher != cfg.teacher:
+        raise ReexportError(f"metadata teacher '{teacher}' is not the config's "
+                            f"'{cfg.teacher}'")
+    subset_gain = SubsetGain(A, B, R, S_base, beta)
+    if cfg.algo == "td3_prio" and cfg.controller != "td3":
+        F_base = F_lqr
+        if cfg.controller == "modified_lqr":
+            F_base = modified_lqr(A, B, Q, R, beta, loss_rates["aoi_greedy"]).F
+    com = com_shape(cfg.algo, cfg.mapping, sc.M, sc.N, sc.L)
+    control = cfg.control_output
+    if cfg.algo == "td3_prio" and cfg.controller != "td3":
+        control = "fixed"
+    if cfg.algo == "gca" and cfg.com_prior and teacher == "alt_aoi" and control == "gain":
+        control = "turns"
+    if control != meta.get("control_output", control):
+        raise ReexportError(f"the config gives control output '{control}', the model says "
+                            f"'{meta['control_output']}'")
+    try:
+        st = {k: float(arrays[f"actor.features.{k}"]) for k in ("x_scale", "p_scale", "u_scale")}
+    except KeyError as e:
+        raise ReexportError(f"the model has no initializer {e}; it is not a training "
+                            f"export") from None
+    # Trainer._g_scale reads only .sc and .subset_gain
+    g_scale = train_g_scale(SimpleNamespace(sc=sc, subset_gain=subset_gain), F_base)
+    return Actor(sc.K, sc.M, sc.N, sc.L, com=com, control_output=control,
+                 cascade=cfg.cascade, layernorm=cfg.layernorm, hidden=cfg.hidden,
+                 use_aoi=cfg.aoi, shared=cfg.algo == "single_td3",
+                 x_scale=st["x_scale"], p_scale=st["p_scale"], u_scale=st["u_scale"],
+                 u_max=20.0 * st["u_scale"], F=F_base,
+                 g_scale=g_scale * (0.25 if control == "subset" else 1),
+                 subset=(subset_gain.G, subset_gain.H),
+                 radio=(10.0 ** ((sc.p_max_dbm - sc.noise_dbm) / 10.0), sc.rate,
+                        sc.blocklength) if cfg.kappa_feature else None,
+                 voi={"C": sc.C, "S": S_base, "V": sc.V, "B": B, "A": A, "R": R}
+                 if cfg.voi_feature else None,
+                 com_prior={"voi": "voi", "sa_aoi": "aoi", "alt_aoi": "alt"}[teacher]
+                 if cfg.com_prior and cfg.algo == "gca" else None)
+
+
+def train_g_scale(trainer, F_base):
+    from .train import Trainer
+
+    return Trainer._g_scale(trainer, F_base)
+
+
+def load_parameters(actor: Actor, arrays: dict, rtol: float = 1e-5) -> list[str]:
+    """Load the ``actor.…`` initializers into ``actor``; returns the buffers kept as rebuilt.
+
+    Every parameter must be in the model with its shape; every ``actor.…`` initializer
+    must name a parameter or buffer; a buffer the model also holds must agree with the
+    rebuilt one (it comes from the scenario) before the model's value is taken.
+    """
+    sd = actor.state_dict()
+    found = {k[len("actor."):]: v for k, v in arrays.items() if k.startswith("actor.")}
+    unknown = sorted(set(found) - set(sd))
+    if unknown:
+        raise ReexportError(f"the model has {len(unknown)} initializers the rebuilt actor "
+                            f"lacks ({', '.join(unknown[:4])}); another architecture?")
+    params = {n for n, _ in actor.named_parameters()}
+    missing = sorted(params - set(found))
+    if missing:
+        raise ReexportError(f"{len(missing)} parameters of the rebuilt actor are not in "
+                            f"the model ({', '.join(missing[:4])})")
+    new = dict(sd)
+    for k, v in found.items():
+        if tuple(v.shape) != tuple(sd[k].shape):
+            raise ReexportError(f"actor.{k} has shape {tuple(v.shape)} in the model, "
+                                f"{tuple(sd[k].shape)} in the rebuilt actor")
+        t = torch.from_numpy(np.array(v, dtype=np.float32))
+        if k not in params:
+            ref = sd[k].double().numpy()
+            err = np.abs(v - ref).max() / max(np.abs(ref).max(), 1e-30)
+            if err > rtol:
+                raise ReexportError(f"buffer actor.{k} of the model differs from the one "
+                                    f"rebuilt from the scenario (relative {err:.2g}); the "
+                                    f"scenario or its loss rates changed since training")
+        new[k] = t
+    actor.load_state_dict(new, strict=True)
+    return sorted(set(sd) - set(found))
+
+
+def with_mask_output(model: onnx.ModelProto) -> onnx.ModelProto:
+    """A copy of a ``turns`` graph that also outputs its actuator mask (B, N).
+
+    The mask is (AoI > 0.5) · (max κ̂ > 0.5), exported as Mul(Cast(Greater), Cast(Greater)):
+    the one Mul both of whose inputs are Casts of Greater nodes.
+    """
+    by_out = {o: n for n in model.graph.node for o in n.output}
+
+    def cast_of_greater(name):
+        n = by_out.get(name)
+        return n is not None and n.op_type == "Cast" and \
+            getattr(by_out.get(n.input[0]), "op_type", "") == "Greater"
+
+    hits = [n for n in model.graph.node if n.op_type == "Mul"
+            and all(cast_of_greater(i) for i in n.input)]
+    if len(hits) != 1:
+        raise ReexportError(f"cannot find the turns mask in the graph ({len(hits)} "
+                            f"candidates)")
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    m.graph.output.append(onnx.helper.make_tensor_value_info(hits[0].output[0],
+                                                             onnx.TensorProto.FLOAT, None))
+    return m
+
+
+def _session(model_or_path, intra_threads: int = 1):
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = intra_threads
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    src = model_or_path.SerializeToString() if isinstance(model_or_path, onnx.ModelProto) \
+        else str(model_or_path)
+    return ort.InferenceSession(src, opts, providers=["CPUExecutionProvider"])
+
+
+class _Recorder:
+    """Acts as the wrapped policy and keeps every observation it is shown."""
+
+    def __init__(self, policy):
+        self.policy, self.seen = policy, []
+        self.no_contention = policy.no_contention
+
+    def reset(self, rngs):
+        self.policy.reset(rngs)
+
+    def act(self, obs):
+        self.seen.append(obs)
+        return self.policy.act(obs)
+
+    def observe(self, D, delivered):
+        self.policy.observe(D, delivered)
+
+
+def verification_states(path, sc, episodes: int, seed: int = 0, n_random: int = 1024) -> dict:
+    """float32 feeds: the states of ``episodes`` EVAL-purpose rollouts of the old model,
+    and random ones (AoI 0–12, CSI from the scenario's gain levels, x̂ from the rollouts
+    scaled by 10^U(−2, 2))."""
+    rec = _Recorder(OnnxPolicy(path, sc))
+    run_policy(BatchedEnv(sc, episodes), rec, seed, np.arange(episodes), EVAL)
+    cat = {k: np.concatenate([getattr(o, k) for o in rec.seen]) for k in (*INPUTS, "aoi")}
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, len(cat["x_hat"]), n_random)
+    rand = Observation(
+        t=np.zeros(n_random, dtype=np.int64),
+        x_hat=cat["x_hat"][pick] * 10.0 ** rng.uniform(-2, 2, (n_random, 1)),
+        P=cat["P"][pick], u_prev=cat["u_prev"][pick],
+        csi=np.asarray(sc.gains)[rng.integers(0, sc.H, size=(n_random, sc.D, sc.L))],
+        aoi=rng.integers(0, 12, size=(n_random, sc.D)))
+    return {k: np.concatenate([cat[k], getattr(rand, k)]).astype(np.float32)
+            for k in (*INPUTS, "aoi")}
+
+
+def _run(sess, feeds, names):
+    """Outputs by name; the mask is the session's third output, whatever its graph name."""
+    use = {i.name for i in sess.get_inputs()}
+    graph_names = [o.name for o in sess.get_outputs()][:len(names)]
+    return dict(zip(names, sess.run(graph_names, {k: v for k, v in feeds.items() if k in use}),
+                    strict=True))
+
+
+def compare(ref: dict, got: dict, rtol: float, what: str) -> dict:
+    """Max differences of ``got`` against ``ref``; :class:`ReexportError` past ``rtol``.
+
+    a_com (in [0, 1]) by absolute difference, a_ctrl per state relative to that state's
+    largest |a_ctrl| (floor 1e-6), the mask exactly."""
+    d_com = float(np.abs(got["a_com"] - ref["a_com"]).max())
+    scale = np.maximum(np.abs(ref["a_ctrl"]).max(axis=1, keepdims=True), 1e-6)
+    d_ctrl = float((np.abs(got["a_ctrl"] - ref["a_ctrl"]) / scale).max())
+    out = {"a_com_max_abs": d_com, "a_ctrl_max_rel": d_ctrl, "states": len(ref["a_com"])}
+    if MASK in ref:
+        out["mask_differs"] = int((got[MASK] != ref[MASK]).any(axis=1).sum())
+        out["mask_on_fraction"] = float(ref[MASK].mean())
+    bad = [f"a_com differs by {d_com:.3g}" if not d_com <= rtol else "",
+           f"a_ctrl differs by {d_ctrl:.3g} relative" if not d_ctrl <= rtol else "",
+           f"the turns mask differs in {out['mask_differs']} states"
+           if out.get("mask_differs") else ""]
+    bad = [b for b in bad if b]
+    if bad:
+        raise ReexportError(f"{what} does not reproduce the old model: {'; '.join(bad)} "
+                            f"(rtol {rtol:g}); nothing written")
+    return out
+
+
+def rebuild(model: onnx.ModelProto, name: str = "model"):
+    """(actor with the model's parameters, scenario, metadata, buffers kept as rebuilt)."""
+    meta = {p.key: p.value for p in model.metadata_props}
+    if "config" not in meta:
+        raise ReexportError(f"{name} has no 'config' metadata; only training exports "
+                            f"can be rebuilt")
+    cfg = TrainConfig.from_dict(json.loads(meta["config"]))
+    sc = load(scenario_path(cfg.scenario))
+    check_model_metadata(meta, sc, name)
+    arrays = named_arrays(model)
+    actor = build_actor(cfg, sc, meta, arrays)
+    rebuilt = load_parameters(actor, arrays)
+    return actor.eval(), sc, meta, rebuilt
+
+
+def reexport(path, out, episodes: int = 16, rtol: float = 1e-4) -> dict:
+    """Rebuild, verify, export, verify again, then move into ``out``. Returns the checks."""
+    path, out = Path(path), Path(out)
+    model = onnx.load(str(path))
+    actor, sc, meta, rebuilt = rebuild(model, path.name)
+    turns = actor.control_output == "turns"
+    names = ["a_com", "a_ctrl"] + ([MASK] if turns else [])
+    feeds = verification_states(path, sc, episodes)
+    old = _run(_session(with_mask_output(model) if turns else model), feeds, names)
+    with torch.no_grad():
+        t = {k: torch.from_numpy(v) for k, v in feeds.items()}
+        a_com, a_ctrl = actor(**{k: v for k, v in t.items() if k != "aoi" or actor.use_aoi})
+        torch_out = {"a_com": a_com.numpy(), "a_ctrl": a_ctrl.numpy()}
+        if turns:
+            torch_out[MASK] = actor.turn_mask(t["csi"], t["aoi"]).numpy()
+    checks = {"torch": compare(old, torch_out, rtol, "the rebuilt actor")}
+    solver = (f"newton_schulz:{actor.solve_iters}" if actor.control_output in ("subset", "turns")
+              else "none")
+    extra = {"reexported_from_sha256": sha256(path), "reexport_git_commit": git_commit(),
+             "solver": solver}
+    tmp = out.with_name(out.name + ".part")
+    try:
+        export_actor(actor, tmp, sc, {**meta, **extra})
+        new_model = onnx.load(str(tmp))
+        new = _run(_session(with_mask_output(new_model) if turns else new_model), feeds, names)
+        checks["onnx"] = compare(old, new, rtol, "the new ONNX file")
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return {"model": str(path), "out": str(out), "solver": solver,
+            "buffers_rebuilt": rebuilt, "checks": checks}
+
+
+# ---------------------------------------------------------------------- measurement
+def node_counts(path) -> dict:
+    nodes = onnx.load(str(path)).graph.node
+    return {"nodes": len(nodes), "non_constant": sum(n.op_type != "Constant" for n in nodes)}
+
+
+def latency(paths, feeds_b1: list, runs: int = 3000, warmup: int = 200) -> dict:
+    """Batch-1 onnxruntime latency of each model (one intra-op thread, ORT_SEQUENTIAL), in
+    one process, the models interleaved call by call; median and p99 in µs."""
+    sess = [_session(p) for p in paths]
+    inputs = [{i.name for i in s.get_inputs()} for s in sess]
+    times = [np.empty(runs) for _ in sess]
+    for i in range(warmup + runs):
+        f = feeds_b1[i % len(feeds_b1)]
+        for j, s in enumerate(sess):
+            fj = {k: v for k, v in f.items() if k in inputs[j]}
+            t0 = time.perf_counter()
+            s.run(None, fj)
+            if i >= warmup:
+                times[j][i - warmup] = time.perf_counter() - t0
+    return {str(p): {"median_us": float(np.median(t) * 1e6),
+                     "p99_us": float(np.quantile(t, 0.99) * 1e6)}
+            for p, t in zip(paths, times, strict=True)}
+
+
+def measure(old, new, episodes: int = 100, seed: int = 0, runs: int = 3000) -> dict:
+    """Node counts, latencies and the SPEC §2 J (EVAL, seed 0) of both, with the paired
+    difference new − old over the same episodes."""
+    from .train import evaluate, paired
+
+    meta = dict(_session(old).get_modelmeta().custom_metadata_map)
+    sc = load(scenario_path(json.loads(meta["config"])["scenario"]))
+    feeds = verification_states(old, sc, 2, n_random=0)
+    b1 = [{k: v[i:i + 1] for k, v in feeds.items()} for i in range(0, len(feeds["x_hat"]), 7)]
+    res = {"nodes": {"old": node_counts(old), "new": node_counts(new)},
+           "latency": latency([old, new], b1, runs)}
+    ev = {k: evaluate(OnnxPolicy(p, sc), sc, episodes, seed) for k, p in (("old", old),
+                                                                           ("new", new))}
+    res["J"] = {k: {"J": v["J"], "J_se": v["J_se"]} for k, v in ev.items()}
+    res["J"]["paired_new_minus_old"] = paired(ev["new"]["per_episode"],
+                                              ev["old"]["per_episode"])
+    res["J"]["episodes_identical"] = int(np.sum(ev["new"]["per_episode"]
+                                                == ev["old"]["per_episode"]))
+    return res
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m training.reexport", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("model", type=Path, help="the exported actor to rebuild")
+    p.add_argument("--out", type=Path, required=True, help="where the new file goes")
+    p.add_argument("--episodes", type=int, default=16,
+                   help="EVAL-purpose rollouts of the old model whose states are compared")
+    p.add_argument("--rtol", type=float, default=1e-4)
+    p.add_argument("--measure", action="store_true",
+                   help="then print node counts, latencies and J of both (SPEC §2)")
+    p.add_argument("--runs", type=int, default=3000, help="latency calls per model")
+    a = p.parse_args(argv)
+    torch.set_num_threads(1)
+    try:
+        report = reexport(a.model, a.out, a.episodes, a.rtol)
+    except (ReexportError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    if a.measure:
+        report["measure"] = measure(a.model, a.out, runs=a.runs)
+    print(json.dumps(report, indent=1, default=lambda v: None if isinstance(v, float)
+                     and not math.isfinite(v) else str(v)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
