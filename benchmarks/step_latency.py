@@ -2,7 +2,7 @@
 
 (a) the in-process step (controller.step: estimator + policy + matching and the
     bookkeeping around them) at L5-N5-M5 and L20-N20-M20, beside the floors of its
-    parts (wncs.estimator.step, the onnxruntime actor, wncs.matching.assign) measured
+    parts (wncs.estimator.LoopFilter.step, the onnxruntime actor, wncs.matching.assign) measured
     in the same run;
 (b) POST /step over loopback, one keep-alive connection, sequential;
 (c) steps/s with 16 concurrent keep-alive connections (one plant each) from a lean
@@ -158,6 +158,7 @@ def in_process(name: str, n: int, model_dir: Path, synthetic: bool = True) -> di
     ctl = plants.put("bench", PlantConfig(scenario=name, policy="gca"))
     assert isinstance(ctl.policy, GCAPolicy), "actor did not load"
     actor = ctl.policy.actor
+    filt = estimator.LoopFilter(sc.A, sc.B, sc.C, sc.V, sc.W)
     rng = np.random.default_rng(0)
     step_us, parse_us, est_us, act_us, match_us = [], [], [], [], []
     inside = []  # the step's own stage timings (reply timing_us)
@@ -181,7 +182,7 @@ def in_process(name: str, n: int, model_dir: Path, synthetic: bool = True) -> di
         y = np.zeros((1, sc.M))
         x, P, u = ctl.x_hat.copy(), ctl.P.copy(), ctl.u_prev.copy()
         t3 = time.perf_counter_ns()
-        estimator.step(x, P, y, received, u, sc.A, sc.B, sc.C, sc.V, sc.W)
+        filt.step(x[0], P[0], y[0], received[0], u[0])
         t4 = time.perf_counter_ns()
         obs = Observation(t=np.array([0]), x_hat=x, P=P, u_prev=u,
                           csi=np.asarray(req.csi)[None], aoi=ctl.aoi)

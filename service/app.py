@@ -49,6 +49,7 @@ def build_services(settings: Settings) -> Services:
                               seed=settings.seed)
     default = registry.put("default", default_cfg, model_path=settings.model.path)
     svc = Services(settings=settings, metrics=metrics, models=models, plants=registry)
+    svc.batcher = step.StepBatcher(svc)
     if settings.state.dir is not None:
         svc.store = StateStore(settings.state.dir, settings.state.every, metrics)
         _restore(svc, default)

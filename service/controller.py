@@ -100,6 +100,22 @@ class Decision:
     by_fallback: bool
 
 
+@dataclass
+class Opened:
+    """A step between :meth:`PlantController.begin` and its decision: slot s−1 closed on
+    copies, the observation of slot s built, nothing of the plant changed yet."""
+
+    slot: int
+    raw: bytes | None
+    req: StepRequest
+    t_recv: int
+    est_ns: int
+    missed: int
+    t_new: int
+    saved: tuple | None  # scheduler memory and policy stream before begin, when randomised
+    obs: Observation
+
+
 class PlantController:
     """One plant: its scenario, policy, estimator state and slot bookkeeping."""
 
@@ -124,6 +140,8 @@ class PlantController:
         self.metrics = metrics
         self._m = metrics.plant(plant_id)
         self._x0, self._P0 = self._prior(config)
+        self.filter = estimator.LoopFilter(scenario.A, scenario.B, scenario.C, scenario.V,
+                                           scenario.W)
         self._fail_logged = 0
         self.reset()
         metrics.fallback_active.labels(plant_id).set(1.0 if self.policy is None else 0.0)
@@ -240,13 +258,28 @@ class PlantController:
         BadInputError
             The request does not fit the plant; no state was changed.
         """
+        op = self.begin(req, raw, t_recv)
+        if isinstance(op, bytes):
+            return op, False
+        try:
+            dec = self._decide(op.obs)
+        except Exception:
+            self.abandon(op)
+            raise
+        return self.finish(op, dec), True
+
+    def begin(self, req: StepRequest, raw: bytes | None = None,
+              t_recv: int | None = None) -> bytes | Opened:
+        """Checks and the close of slot s−1, nothing committed: the replayed reply
+        (bytes) or the :class:`Opened` step to decide and :meth:`finish` (or
+        :meth:`abandon`). Raises as :meth:`step`."""
         t_recv = time.perf_counter_ns() if t_recv is None else t_recv
         s = req.slot
         if self.slot is not None:
             if s == self.slot:
                 if (raw is not None and raw == self.last_body) or req == self.last_request:
                     self.metrics.replays.labels(self.id).inc()
-                    return self.last_reply, False
+                    return self.last_reply
                 self.metrics.conflicts.labels(self.id).inc()
                 raise SlotConflictError(f"slot {s} was already answered with another body")
             if s < self.slot:
@@ -259,7 +292,6 @@ class PlantController:
             self.metrics.rejected.labels(self.id).inc()
             raise
         sc = self.sc
-        m_steps, h_est, h_pol, h_match, h_total, m_dead, m_fb, m_missed = self._m
 
         # ---- close slot s−1 (and the lost slots of a gap)
         t0 = time.perf_counter_ns()
@@ -274,14 +306,9 @@ class PlantController:
                 received = np.zeros(sc.M, dtype=bool)
                 acked = np.zeros(sc.N, dtype=bool)
                 y = np.zeros(sc.M)
-            u_rx = np.where(acked, self.u_prev_tx, 0.0)[None]
-            if received.any():
-                x_hat, P = estimator.step(
-                    self.x_hat, self.P, y[None], received[None], u_rx,
-                    sc.A, sc.B, sc.C, sc.V, sc.W,
-                )
-            else:  # no row: the update is the identity (wncs.estimator.update), skip it
-                x_hat, P = estimator.predict(self.x_hat, self.P, sc.A, sc.B, u_rx, sc.W)
+            u1 = np.where(acked, self.u_prev_tx, 0.0)
+            xe, Pe = self.filter.step(self.x_hat[0], self.P[0], y, received, u1)
+            x_hat, P, u_rx = xe[None], Pe[None], u1[None]
             delivered = np.concatenate([received, acked])[None]
             decider = self.fallback if self.by_fallback else self.policy
             if decider.scheduler.randomised:
@@ -290,34 +317,41 @@ class PlantController:
             aoi = aoi_next(self.aoi, delivered)
             if lost > 1:
                 missed = lost - 1
-                zero = np.zeros((1, sc.N))
+                zero = np.zeros(sc.N)
+                xe, Pe = x_hat[0], P[0]
                 for _ in range(missed):
-                    x_hat, P = estimator.predict(x_hat, P, sc.A, sc.B, zero, sc.W)
+                    xe, Pe = self.filter.predict(xe, Pe, zero)
+                x_hat, P = xe[None], Pe[None]
                 aoi = aoi + missed
-                u_rx = zero
+                u_rx = zero[None]
             t_new = self.t + lost
         t1 = time.perf_counter_ns()
-
-        # ---- decide slot s
         obs = Observation(t=np.array([t_new]), x_hat=x_hat, P=P, u_prev=u_rx, csi=G[None],
                           aoi=aoi)
-        try:
-            dec = self._decide(obs)
-        except Exception:
-            if saved is not None:
-                saved[0].scheduler.restore(0, saved[1])
-                self.rng.bit_generator.state = saved[2]
-            raise
-        self.x_hat, self.P, self.u_prev, self.aoi, self.t = x_hat, P, u_rx, aoi, t_new
+        return Opened(s, raw, req, t_recv, t1 - t0, missed, t_new, saved, obs)
+
+    def abandon(self, op: Opened) -> None:
+        """Undo what :meth:`begin` did to the scheduler memory and the policy stream."""
+        if op.saved is not None:
+            op.saved[0].scheduler.restore(0, op.saved[1])
+            self.rng.bit_generator.state = op.saved[2]
+
+    def finish(self, op: Opened, dec: Decision) -> bytes:
+        """Commit slot ``op.slot`` with its decision; returns the reply."""
+        sc = self.sc
+        m_steps, h_est, h_pol, h_match, h_total, m_dead, m_fb, m_missed = self._m
+        obs = op.obs
+        self.x_hat, self.P, self.u_prev, self.aoi, self.t = (
+            obs.x_hat, obs.P, obs.u_prev, obs.aoi, op.t_new)
         # x̂ᵀQx̂ and Tr(QP) of the slot's prior (wncs.cost.cost_parts, unbatched)
         x0 = self.x_hat[0]
         state_cost = float(x0 @ sc.Q @ x0)
         est_cost = float(np.einsum("ij,ji->", sc.Q, self.P[0]))
         sensor_ch, actuator_ch = _split(dec.D, sc.M)
         self.D_prev, self.u_prev_tx, self.by_fallback = dec.D, dec.u, dec.by_fallback
-        self.slot = s
-        est_ns = t1 - t0
-        total_ns = time.perf_counter_ns() - t_recv
+        self.slot = s = op.slot
+        est_ns, missed = op.est_ns, op.missed
+        total_ns = time.perf_counter_ns() - op.t_recv
         met = total_ns <= self.slot_ms * 1e6
         body = _reply_json(
             s, sensor_ch, actuator_ch, dec.u,
@@ -326,7 +360,7 @@ class PlantController:
             (est_ns // 1000, dec.policy_ns // 1000, dec.matching_ns // 1000, total_ns // 1000),
             met, missed,
         )
-        self.last_body, self.last_request, self.last_reply = raw, req, body
+        self.last_body, self.last_request, self.last_reply = op.raw, op.req, body
         m_steps.inc()
         h_est.observe(est_ns * 1e-9)
         h_pol.observe(dec.policy_ns * 1e-9)
@@ -338,7 +372,7 @@ class PlantController:
             m_fb.inc()
         if missed:
             m_missed.inc(missed)
-        return body, True
+        return body
 
     def _decide(self, obs: Observation) -> Decision:
         if isinstance(self.policy, GCAPolicy):
@@ -451,6 +485,85 @@ class PlantController:
             self.policy.scheduler.restore(0, mem["policy"])
         if self.fallback is not None and mem.get("fallback"):
             self.fallback.scheduler.restore(0, mem["fallback"])
+
+
+def step_batch(items) -> list:
+    """Step several plants at once: one actor run for all the plants that share a model.
+
+    ``items`` are ``(controller, request, raw body, t_recv)``; the result of each, in
+    order, is ``(reply bytes, stepped)`` or the exception :meth:`PlantController.step`
+    would have raised. Each plant's step is the one :meth:`PlantController.step` takes
+    (the actor's rows do not depend on each other); a plant named twice is stepped
+    again after the others, in order. Plants whose batched run fails decide one by
+    one, where the usual fallback applies.
+    """
+    results: list = [None] * len(items)
+    seen: set[int] = set()
+    again: list[int] = []
+    by_actor: dict[int, list] = {}
+    alone: list = []
+    for i, (ctl, req, raw, t_recv) in enumerate(items):
+        if id(ctl) in seen:
+            again.append(i)
+            continue
+        seen.add(id(ctl))
+        try:
+            op = ctl.begin(req, raw, t_recv)
+        except Exception as e:
+            results[i] = e
+            continue
+        if isinstance(op, bytes):
+            results[i] = (op, False)
+        elif isinstance(ctl.policy, GCAPolicy):
+            by_actor.setdefault(id(ctl.policy.actor), []).append((i, ctl, op))
+        else:
+            alone.append((i, ctl, op))
+    decided: list = []
+    for members in by_actor.values():
+        if len(members) == 1:
+            alone.extend(members)
+            continue
+        actor = members[0][1].policy.actor
+        obs = Observation(
+            t=np.concatenate([op.obs.t for _, _, op in members]),
+            x_hat=np.concatenate([op.obs.x_hat for _, _, op in members]),
+            P=np.concatenate([op.obs.P for _, _, op in members]),
+            u_prev=np.concatenate([op.obs.u_prev for _, _, op in members]),
+            csi=np.concatenate([op.obs.csi for _, _, op in members]),
+            aoi=np.concatenate([op.obs.aoi for _, _, op in members]),
+        )
+        t0 = time.perf_counter_ns()
+        try:
+            a_com, a_ctrl = actor.run(obs)
+        except Exception:  # decide one by one: a failing plant falls back, the rest go on
+            alone.extend(members)
+            continue
+        p_ns = time.perf_counter_ns() - t0
+        for k, (i, ctl, op) in enumerate(members):
+            try:
+                D, u, m_ns = ctl.policy.match(a_com[k], a_ctrl[k], op.obs.csi[0])
+                decided.append((i, ctl, op, Decision(D, u, p_ns, m_ns, False)))
+            except Exception as e:
+                ctl.abandon(op)
+                results[i] = e
+    for i, ctl, op in alone:
+        try:
+            decided.append((i, ctl, op, ctl._decide(op.obs)))
+        except Exception as e:
+            ctl.abandon(op)
+            results[i] = e
+    for i, ctl, op, dec in decided:
+        try:
+            results[i] = (ctl.finish(op, dec), True)
+        except Exception as e:
+            results[i] = e
+    for i in again:
+        ctl, req, raw, t_recv = items[i]
+        try:
+            results[i] = ctl.step(req, raw, t_recv)
+        except Exception as e:
+            results[i] = e
+    return results
 
 
 class Plants:

@@ -51,6 +51,10 @@ class Metrics:
         self.state_writes = Counter(
             "wncs_state_writes_total", "State files written", ["result"], registry=r
         )
+        self.batch_size = Histogram(
+            "wncs_step_batch_size", "Step requests stepped together (one actor run a model)",
+            buckets=(1, 2, 4, 8, 16, 32, 64), registry=r,
+        )
         self._per_plant: dict[str, tuple] = {}
 
     def plant(self, plant_id: str):

@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -188,8 +189,14 @@ class OnnxActor:
                 if self.has_aoi:
                     b["aoi"][...] = obs.aoi
                 self.session.run_with_iobinding(self._io)
+                a_com, a_ctrl = self._out["a_com"], self._out["a_ctrl"]
+                # the bound buffers fix the shapes; a sum in float64 is finite exactly when
+                # every float32 entry is
+                if not math.isfinite(float(a_com.sum(dtype=np.float64))
+                                     + float(a_ctrl.sum(dtype=np.float64))):
+                    raise ModelUnavailableError("failing", "model output is not finite")
                 # float64 copies leave the lock: the buffers are the next slot's
-                return self._checked(self._out["a_com"], self._out["a_ctrl"], 1)
+                return a_com.astype(np.float64), a_ctrl.astype(np.float64)
         feeds = {
             "x_hat": obs.x_hat.astype(np.float32),
             "P": obs.P.astype(np.float32),
@@ -260,13 +267,19 @@ class GCAPolicy:
         t0 = time.perf_counter_ns()
         a_com, a_ctrl = self.actor.run(obs)
         t1 = time.perf_counter_ns()
+        D, u, m_ns = self.match(a_com[0], a_ctrl[0], obs.csi[0])
+        return D, u, t1 - t0, m_ns
+
+    def match(self, a_com, a_ctrl, csi):
+        """(D, u, matching_ns) of one plant from its actor output a_com (M+N, L), a_ctrl (N,)."""
+        t1 = time.perf_counter_ns()
         # a_com ⊙ κ(G) in float64, then MBGM; pairs with weight ≤ 1e-6 dropped
-        w = a_com[0] * knowledge(self.actor.knowledge, self.sc, obs.csi[0])
+        w = a_com * knowledge(self.actor.knowledge, self.sc, csi)
         D = assign(w, DROP_BELOW)
         t2 = time.perf_counter_ns()
         scheduled = D[self.sc.M :].any(axis=1)
-        u = np.where(scheduled, a_ctrl[0], 0.0)
-        return D, u, t1 - t0, t2 - t1
+        u = np.where(scheduled, a_ctrl, 0.0)
+        return D, u, t2 - t1
 
 
 # --------------------------------------------------------------------------- model store

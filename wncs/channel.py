@@ -42,14 +42,20 @@ def success_probability(gamma, rate: float, blocklength: int):
         Blocklength l in symbols.
     """
     gamma = np.asarray(gamma, dtype=np.float64)
+    if gamma.size and gamma.min() > 0:  # every pair has a gain (the service's CSI): no mask
+        return _success(gamma, rate, blocklength)
     out = np.zeros_like(gamma)
     pos = gamma > 0
-    g = gamma[pos]
+    out[pos] = _success(gamma[pos], rate, blocklength)
+    return out
+
+
+def _success(g, rate: float, blocklength: int):
+    """Φ(z) of :func:`success_probability` for γ > 0."""
     # V(γ) = (1 − (1+γ)⁻²)(log2 e)²
     dispersion = (1.0 - (1.0 + g) ** -2) * LOG2E**2
     z = (np.log2(1.0 + g) - rate) / np.sqrt(dispersion / blocklength)
-    out[pos] = ndtr(z)
-    return out
+    return ndtr(z)
 
 
 def success_table(gains, p_max_dbm: float, noise_dbm: float, rate: float, blocklength: int):

@@ -8,6 +8,7 @@ it updates on the sensor rows that arrived and predicts to t+1.
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg import lapack
 
 
 def update(x_hat, P, y, received, C, V):
@@ -77,3 +78,77 @@ def step(x_hat, P, y, received, u_rx, A, B, C, V, W):
     """Update on slot t's received rows, then predict to slot t+1."""
     x_est, P_est = update(x_hat, P, y, received, C, V)
     return predict(x_est, P_est, A, B, u_rx, W)
+
+
+# ---------------------------------------------------------------------------- one loop
+
+
+class LoopFilter:
+    """The mKF of one loop, for the service's one-plant-per-request slot path.
+
+    Same result as :func:`step` with B = 1 (to rounding), at a fraction of its
+    cost: the received rows are taken by index (the rows of C and the block of V
+    of each received set are kept once made), ``np.dot`` on 2-D arrays and a
+    Cholesky solve of S (SPD: V is). Holds the model only, no estimate.
+
+    Parameters
+    ----------
+    A : ndarray (K, K)
+    B : ndarray (K, N)
+    C : ndarray (M, K)
+    V : ndarray (M, M)
+    W : ndarray (K, K)
+    """
+
+    def __init__(self, A, B, C, V, W):
+        self.A, self.B, self.C, self.V, self.W = (
+            np.ascontiguousarray(a, dtype=np.float64) for a in (A, B, C, V, W))
+        self.At = np.ascontiguousarray(self.A.T)
+        self._rows: dict[bytes, tuple] = {}
+
+    def _received(self, received):
+        key = np.packbits(received).tobytes()
+        rows = self._rows.get(key)
+        if rows is None:
+            r = np.flatnonzero(received)
+            Cr = np.ascontiguousarray(self.C[r])
+            rows = (r, Cr, np.ascontiguousarray(Cr.T),
+                    np.ascontiguousarray(self.V[np.ix_(r, r)]))
+            self._rows[key] = rows
+        return rows
+
+    def update(self, x_hat, P, y, received):
+        """Measurement update on the received rows (Joseph form).
+
+        x_hat (K,), P (K, K), y (M,), received (M,) bool → x_est (K,), P_est (K, K).
+        """
+        if not received.any():
+            return x_hat, P
+        dot = np.dot
+        r, Cr, Crt, Vr = self._received(received)
+        PCt = dot(P, Crt)  # P C_rᵀ, (K, m)
+        # S = C_r P C_rᵀ + V_rr
+        S = dot(Cr, PCt) + Vr
+        # K = P C_rᵀ S⁻¹: solve S Kᵀ = C_r P (S SPD, Cholesky)
+        _, KgT, info = lapack.dposv(S, PCt.T)
+        if info != 0:  # S not numerically positive definite: a general solve
+            KgT = np.linalg.solve(S, PCt.T)
+        Kg = KgT.T
+        x_est = x_hat + dot(Kg, y[r] - dot(Cr, x_hat))
+        # P_est = (I − K C_r) P (I − K C_r)ᵀ + K V_rr Kᵀ
+        I_KC = -dot(Kg, Cr)
+        I_KC.flat[:: I_KC.shape[0] + 1] += 1.0
+        P_est = dot(dot(I_KC, P), I_KC.T) + dot(dot(Kg, Vr), KgT)
+        return x_est, 0.5 * (P_est + P_est.T)
+
+    def predict(self, x_est, P_est, u_rx):
+        """x̂(t+1) = A x̂_est + B u_rx, P(t+1) = A P_est Aᵀ + W; x (K,), P (K, K), u (N,)."""
+        dot = np.dot
+        x_next = dot(self.A, x_est) + dot(self.B, u_rx)
+        P_next = dot(dot(self.A, P_est), self.At) + self.W
+        return x_next, 0.5 * (P_next + P_next.T)
+
+    def step(self, x_hat, P, y, received, u_rx):
+        """Update on slot t's received rows, then predict to slot t+1 (no batch axis)."""
+        x_est, P_est = self.update(x_hat, P, y, received)
+        return self.predict(x_est, P_est, u_rx)

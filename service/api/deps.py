@@ -25,6 +25,7 @@ class Services:
     plants: Plants
     store: StateStore | None = None
     zenoh: Any = None
+    batcher: Any = None  # service.api.step.StepBatcher, made with the services
     ready: bool = False
     info: dict = field(default_factory=dict)
 

@@ -4,15 +4,17 @@ The body is parsed by pydantic straight from the raw bytes
 (``model_validate_json``), several times faster than FastAPI's json-module
 parse at 20×20×20, and the reply is written once and replayed as bytes.
 
-:func:`handle_step` is the whole route: token, parse, step, error mapping. The
-FastAPI routes below call it and carry the OpenAPI contract; :class:`StepFastPath`,
-an ASGI middleware, calls the same function before FastAPI's routing and
-dependency machinery, which cost about as much as the controller step itself
-(≈ 100 µs a request measured here).
+:func:`handle_steps` is the whole route: token, parse, step, error mapping, for
+the requests that :class:`StepBatcher` gathered from one event-loop iteration
+(under load, one actor run serves them all). The FastAPI routes below go through
+it and carry the OpenAPI contract; :class:`StepFastPath`, an ASGI middleware,
+reaches it before FastAPI's routing and dependency machinery, which cost about as
+much as the controller step itself (≈ 100 µs a request measured here).
 """
 
 from __future__ import annotations
 
+import asyncio
 import hmac
 import json
 import logging
@@ -23,6 +25,7 @@ from typing import Annotated
 from fastapi import APIRouter, Path, Request, Response
 from pydantic import ValidationError
 
+from ..controller import step_batch
 from ..errors import BadInputError, PlantNotFoundError, SlotConflictError
 from ..schemas import PLANT_ID, StepReply, StepRequest
 from .deps import Services, services_of
@@ -62,42 +65,114 @@ def _error(status: int, detail) -> tuple[int, bytes, list]:
     return status, json.dumps({"detail": detail}).encode(), headers
 
 
-def handle_step(svc: Services, plant_id: str, raw: bytes, authorization: bytes | None,
-                t_recv: int) -> tuple[int, bytes, list]:
-    """(status, body, headers) of one step request; never raises for a client error."""
+def _authorized(svc: Services, authorization: bytes | None) -> bool:
     token = svc.settings.security.token
-    if token is not None:
-        scheme, _, value = (authorization or b"").partition(b" ")
-        if scheme.lower() != b"bearer" or not hmac.compare_digest(
-            value, token.get_secret_value().encode()
-        ):
-            return _error(401, "missing or wrong bearer token")
-    try:
-        ctl = svc.plants.get(plant_id)
+    if token is None:
+        return True
+    scheme, _, value = (authorization or b"").partition(b" ")
+    return scheme.lower() == b"bearer" and hmac.compare_digest(
+        value, token.get_secret_value().encode())
+
+
+def _outcome(svc: Services, plant_id: str, ctl, result) -> tuple[int, bytes, list]:
+    if isinstance(result, BadInputError):
+        return _error(422, result.detail())
+    if isinstance(result, SlotConflictError):
+        return _error(409, str(result))
+    if isinstance(result, Exception):
+        log.error("internal error stepping plant %s", plant_id, exc_info=result)
+        return _error(500, "internal error")
+    body, stepped = result
+    if stepped and svc.store is not None:
+        svc.store.stepped(ctl)
+    return 200, body, _JSON
+
+
+def handle_steps(svc: Services, requests) -> list[tuple[int, bytes, list]]:
+    """(status, body, headers) of each ``(plant_id, raw, authorization, t_recv)``, in order;
+    the valid ones are stepped together (:func:`service.controller.step_batch`). Never
+    raises for a client error."""
+    out: list = [None] * len(requests)
+    batch, where = [], []
+    for i, (plant_id, raw, authorization, t_recv) in enumerate(requests):
+        if not _authorized(svc, authorization):
+            out[i] = _error(401, "missing or wrong bearer token")
+            continue
+        try:
+            ctl = svc.plants.get(plant_id)
+        except PlantNotFoundError as e:
+            out[i] = _error(404, str(e))
+            continue
         try:
             req = StepRequest.model_validate_json(raw)
         except ValidationError as e:
             svc.metrics.rejected.labels(plant_id).inc()
-            return _error(422, validation_errors(e))
-        body, stepped = ctl.step(req, raw, t_recv)
-    except BadInputError as e:
-        return _error(422, e.detail())
-    except SlotConflictError as e:
-        return _error(409, str(e))
-    except PlantNotFoundError as e:
-        return _error(404, str(e))
-    if stepped and svc.store is not None:
-        svc.store.stepped(ctl)
-    return 200, body, _JSON
+            out[i] = _error(422, validation_errors(e))
+            continue
+        batch.append((ctl, req, raw, t_recv))
+        where.append(i)
+    if len(batch) == 1:  # the usual case off peak: no batch to build
+        ctl, req, raw, t_recv = batch[0]
+        try:
+            results = [ctl.step(req, raw, t_recv)]
+        except Exception as e:
+            results = [e]
+    else:
+        results = step_batch(batch) if batch else []
+    for i, (ctl, *_), result in zip(where, batch, results, strict=True):
+        out[i] = _outcome(svc, requests[i][0], ctl, result)
+    svc.metrics.batch_size.observe(len(batch))
+    return out
+
+
+def handle_step(svc: Services, plant_id: str, raw: bytes, authorization: bytes | None,
+                t_recv: int) -> tuple[int, bytes, list]:
+    """(status, body, headers) of one step request; never raises for a client error."""
+    return handle_steps(svc, [(plant_id, raw, authorization, t_recv)])[0]
+
+
+class StepBatcher:
+    """Steps together the requests that arrive in the same event-loop iteration.
+
+    A request's handler waits for the batch; the batch runs as the next callback of
+    the loop, after the other connections that were readable at the same moment have
+    read their requests. Off peak that is one request (one loop hop more than calling
+    :func:`handle_step`); under load the batch grows with the queue, and the actor
+    runs once for all its plants instead of once each — its cost hardly grows with
+    the batch (≈ 11 µs a plant at 16 plants against ≈ 80–125 µs alone, 5×5×5).
+    """
+
+    def __init__(self, svc: Services):
+        self.svc = svc
+        self._pending: list = []
+
+    async def step(self, plant_id: str, raw: bytes, authorization: bytes | None,
+                   t_recv: int) -> tuple[int, bytes, list]:
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        if not self._pending:
+            loop.call_soon(self._run)
+        self._pending.append(((plant_id, raw, authorization, t_recv), fut))
+        return await fut
+
+    def _run(self) -> None:
+        batch, self._pending = self._pending, []
+        try:
+            results = handle_steps(self.svc, [req for req, _ in batch])
+        except Exception:  # never leave a request waiting
+            log.exception("internal error stepping a batch of %d", len(batch))
+            results = [_error(500, "internal error")] * len(batch)
+        for (_, fut), res in zip(batch, results, strict=True):
+            if not fut.done():
+                fut.set_result(res)
 
 
 async def _route(plant_id: str, request: Request) -> Response:
     t_recv = time.perf_counter_ns()
     svc = services_of(request)
     raw = await request.body()
-    status, body, headers = handle_step(svc, plant_id, raw,
-                                        request.headers.get("authorization", "").encode(),
-                                        t_recv)
+    status, body, headers = await svc.batcher.step(
+        plant_id, raw, request.headers.get("authorization", "").encode(), t_recv)
     return Response(body, status_code=status,
                     headers={k.decode(): v.decode() for k, v in headers})
 
@@ -156,11 +231,7 @@ class StepFastPath:
         for k, v in scope["headers"]:
             if k == b"authorization":
                 auth = v
-        try:
-            status, body, headers = handle_step(svc, plant_id, raw, auth, t_recv)
-        except Exception:  # the same answer as FastAPI's handler: no internals
-            log.exception("internal error on POST %s", path)
-            status, body, headers = _error(500, "internal error")
+        status, body, headers = await svc.batcher.step(plant_id, raw, auth, t_recv)
         await send({"type": "http.response.start", "status": status,
                     "headers": [*headers, (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
