@@ -234,3 +234,49 @@ def test_stable_full_arrival_converges_to_riccati():
                                np.zeros((1, N)), A, B, C, V, W)
     P_inf = solve_discrete_are(A.T, C.T, W, V)  # the prior covariance at steady state
     np.testing.assert_allclose(P[0], P_inf, rtol=1e-8, atol=1e-10)
+
+
+# ---------------------------------------------------------------------------- one loop
+
+
+@given(seed=st.integers(0, 2**16), masks=arrays(bool, (40, 3)))
+def test_loop_filter_equals_textbook_and_batched_filter(seed, masks):
+    """LoopFilter (the service's slot path) against the textbook filter on the received rows
+    and against the batched functions, over a run of random arrival patterns."""
+    rng, A, B, C, W, V = system(seed, stable=True)
+    K, N = A.shape[0], B.shape[1]
+    f = estimator.LoopFilter(A, B, C, V, W)
+    x, P = rng.standard_normal(K), random_spd(rng, K)
+    xt, Pt = x.copy(), P.copy()
+    xb, Pb = x[None].copy(), P[None].copy()
+    for mask in masks:
+        y = rng.standard_normal(C.shape[0])
+        u = rng.standard_normal(N)
+        x, P = f.step(x, P, y, mask, u)
+        r = np.flatnonzero(mask)
+        xt, Pt = textbook_update(xt, Pt, y[r], C[r], V[np.ix_(r, r)])
+        xt, Pt = textbook_predict(xt, Pt, A, B, u, W)
+        xb, Pb = estimator.step(xb, Pb, y[None], mask[None], u[None], A, B, C, V, W)
+        np.testing.assert_allclose(x, xt, rtol=1e-8, atol=1e-8)
+        np.testing.assert_allclose(P, Pt, rtol=1e-8, atol=1e-8)
+        np.testing.assert_allclose(x, xb[0], rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(P, Pb[0], rtol=1e-10, atol=1e-10)
+        np.testing.assert_array_equal(P, P.T)
+
+
+def test_loop_filter_no_row_is_prediction_and_general_solve_when_not_pd():
+    rng, A, B, C, W, V = system(3)
+    f = estimator.LoopFilter(A, B, C, V, W)
+    x, P = rng.standard_normal(4), random_spd(rng, 4)
+    u = rng.standard_normal(2)
+    none = np.zeros(3, dtype=bool)
+    np.testing.assert_array_equal(f.step(x, P, np.full(3, np.nan), none, u)[0],
+                                  f.predict(x, P, u)[0])
+    # V indefinite: S = C P Cᵀ + V is not positive definite, Cholesky fails, solve answers
+    Vbad = -4.0 * np.eye(3)
+    g = estimator.LoopFilter(A, B, C, Vbad, W)
+    y = rng.standard_normal(3)
+    allr = np.ones(3, dtype=bool)
+    xg, Pg = g.update(x, P, y, allr)
+    xt, Pt = textbook_update(x, P, y, C, Vbad)
+    np.testing.assert_allclose(xg, xt, rtol=1e-8, atol=1e-8)
