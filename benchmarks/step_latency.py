@@ -220,11 +220,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_service(model_dir: Path, port: int, zenoh_port: int | None = None):
+def start_service(model_dir: Path, port: int, zenoh_port: int | None = None,
+                  batch: bool = True):
     env = {k: v for k, v in os.environ.items() if not k.startswith("WNCS_")}
     env["WNCS_MODEL__DIR"] = str(model_dir)
     cmd = [sys.executable, "-m", "service", "--port", str(port), "--policy", "gca",
-           "--log-level", "warning"]
+           "--log-level", "warning", "--batch" if batch else "--no-batch"]
     if zenoh_port is not None:
         cmd += ["--listen", f"tcp/127.0.0.1:{zenoh_port}"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env)
@@ -344,6 +345,31 @@ def http_concurrent(port: int, sc, conns: int = 16, seconds: float = 5.0) -> dic
             "client_cpu_share": cpu / wall, "client_us_per_step": cpu / total * 1e6}
 
 
+def batch_counts(port: int) -> tuple[float, float]:
+    """(sum, count) of the service's step batch-size histogram."""
+    st, text = LeanHTTP(port).request(b"GET", b"/metrics")
+    total = count = 0.0
+    for line in text.decode().splitlines():
+        if line.startswith("wncs_step_batch_size_sum"):
+            total = float(line.split()[-1])
+        elif line.startswith("wncs_step_batch_size_count"):
+            count = float(line.split()[-1])
+    return total, count
+
+
+def concurrent_on(proc, port: int, sc, seconds: float) -> dict:
+    """(c) against a running service, with its CPU share and mean batch size."""
+    b0 = batch_counts(port)
+    cpu0, t0 = proc_cpu(proc.pid), time.perf_counter()
+    res = http_concurrent(port, sc, seconds=seconds)
+    cpu = proc_cpu(proc.pid) - cpu0
+    res["server_cpu_share"] = cpu / (time.perf_counter() - t0)
+    res["server_us_per_step"] = cpu / res["steps"] * 1e6
+    b1 = batch_counts(port)
+    res["mean_batch"] = (b1[0] - b0[0]) / (b1[1] - b0[1]) if b1[1] > b0[1] else 1.0
+    return res
+
+
 def zenoh_queryable(port: int, zport: int, n: int, sc) -> dict:
     import zenoh
 
@@ -416,6 +442,7 @@ def report(res: dict) -> str:
             f"{r['floor']:.0f} | {r['ratio']:.2f} | {r['parse_p50']:.0f} / "
             f"{r['parse_p99']:.0f} |")
     h, c, z = res["http"], res["concurrent"], res.get("zenoh")
+    c1 = res.get("concurrent_alone")
     lines += [
         "",
         "## (b) POST /step, one keep-alive connection, sequential (µs, L5-N5-M5)",
@@ -425,13 +452,25 @@ def report(res: dict) -> str:
         "",
         f"## (c) {c['conns']} concurrent connections (L5-N5-M5, one plant each)",
         "",
-        "| steps/s | steps | wall s | server CPU share | client CPU share "
-        "| client µs per step |",
-        "|---|---|---|---|---|---|",
-        f"| {c['steps_per_s']:.0f} | {c['steps']} | {c['wall_s']:.1f} | "
-        f"{c.get('server_cpu_share', float('nan')):.2f} | "
-        f"{c['client_cpu_share']:.2f} | {c['client_us_per_step']:.0f} |",
+        "Batched: the service as shipped, stepping together the requests that arrive in "
+        "one event-loop iteration (one actor run for them all); alone: the same service "
+        "with `--no-batch`, measured after it in the same run (the baseline).",
+        "",
+        "| service | steps/s | steps | wall s | mean batch | server CPU share "
+        "| server µs per step | client CPU share | client µs per step |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
+    for label, r in (("batched", c), ("alone (`--no-batch`)", c1)):
+        if r is None:
+            continue
+        lines.append(
+            f"| {label} | {r['steps_per_s']:.0f} | {r['steps']} | {r['wall_s']:.1f} | "
+            f"{r.get('mean_batch', 1.0):.1f} | {r.get('server_cpu_share', float('nan')):.2f} | "
+            f"{r.get('server_us_per_step', float('nan')):.0f} | "
+            f"{r['client_cpu_share']:.2f} | {r['client_us_per_step']:.0f} |")
+    if c1:
+        lines += ["", f"Batched / alone: {c['steps_per_s'] / c1['steps_per_s']:.2f}× the "
+                  "steps per second."]
     if z:
         lines += [
             "",
@@ -481,14 +520,20 @@ def main(argv=None) -> int:
         try:
             res["http"] = http_sequential(port, n, sc)
             print(res["http"], flush=True)
-            cpu0, t0 = proc_cpu(proc.pid), time.perf_counter()
-            res["concurrent"] = http_concurrent(port, sc, seconds=3.0 if a.quick else 8.0)
-            res["concurrent"]["server_cpu_share"] = (
-                (proc_cpu(proc.pid) - cpu0) / (time.perf_counter() - t0))
+            res["concurrent"] = concurrent_on(proc, port, sc, 3.0 if a.quick else 8.0)
             print(res["concurrent"], flush=True)
             if zport is not None:
                 res["zenoh"] = zenoh_queryable(port, zport, n, sc)
                 print(res["zenoh"], flush=True)
+        finally:
+            proc.terminate()
+            proc.wait(timeout=20)
+        # the baseline of (c) in the same run: the same service stepping each request alone
+        port = free_port()
+        proc = start_service(model_dir, port, None, batch=False)
+        try:
+            res["concurrent_alone"] = concurrent_on(proc, port, sc, 3.0 if a.quick else 8.0)
+            print(res["concurrent_alone"], flush=True)
         finally:
             proc.terminate()
             proc.wait(timeout=20)

@@ -22,6 +22,8 @@ def parse_args(argv=None) -> dict:
     p.add_argument("--seed", type=int)
     p.add_argument("--model", type=Path, help="ONNX model of the default plant")
     p.add_argument("--slot-ms", type=float, help="slot budget of every plant without its own")
+    p.add_argument("--batch", action=argparse.BooleanOptionalAction, default=None,
+                   help="step HTTP requests that arrive together in one go (default: on)")
     p.add_argument("--state-dir", type=Path, help="persist controller state here")
     p.add_argument("--state-every", type=int, help="write state every S slots")
     p.add_argument("--token", help="bearer token for mutating endpoints")
@@ -39,7 +41,7 @@ def parse_args(argv=None) -> dict:
     }.items() if v is not None}
     groups = {
         "model": {"path": a.model},
-        "slot": {"slot_ms": a.slot_ms},
+        "slot": {"slot_ms": a.slot_ms, "batch": a.batch},
         "state": {"dir": a.state_dir, "every": a.state_every},
         "security": {"token": a.token},
         "zenoh": {"enabled": True if (a.zenoh or a.listen or a.connect) else None,

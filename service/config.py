@@ -57,6 +57,10 @@ class SlotSettings(BaseModel):
     slot_ms: float | None = Field(
         None, gt=0, description="Budget of every plant without its own (default: scenario's)."
     )
+    batch: bool = Field(
+        True, description="Step the HTTP requests that arrive together in one go (one actor "
+        "run a model for all their plants); off: each alone, in arrival order."
+    )
 
 
 class StateSettings(BaseModel):

@@ -119,9 +119,11 @@ def test_batch_with_failing_actor_falls_back_per_plant(monkeypatch):
         assert rep["policy"] == ("csi_greedy+lqr" if POLICIES[i] == "gca" else POLICIES[i])
 
 
-def test_concurrent_http_requests_are_batched_and_answered():
-    """Requests of several clients at once all get their own plant's reply (HTTP)."""
-    app = make_app()
+@pytest.mark.parametrize("batch", [True, False])
+def test_concurrent_http_requests_are_batched_and_answered(batch):
+    """Requests of several clients at once all get their own plant's reply (HTTP); with
+    batching off every request is stepped alone."""
+    app = make_app(slot={"batch": batch})
     n = 8
     with TestClient(app) as client:
         for i in range(n):
@@ -149,6 +151,8 @@ def test_concurrent_http_requests_are_batched_and_answered():
         total = {s.name: s.value for s in count.samples}
         assert total["wncs_step_batch_size_count"] >= 1
         assert total["wncs_step_batch_size_sum"] == n
+        if not batch:
+            assert total["wncs_step_batch_size_count"] == n
 
 
 @pytest.mark.parametrize("bad", ["token", "plant", "json"])

@@ -148,6 +148,8 @@ class StepBatcher:
 
     async def step(self, plant_id: str, raw: bytes, authorization: bytes | None,
                    t_recv: int) -> tuple[int, bytes, list]:
+        if not self.svc.settings.slot.batch:
+            return handle_step(self.svc, plant_id, raw, authorization, t_recv)
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
         if not self._pending:
