@@ -37,7 +37,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.controller import Plants  # noqa: E402
+from service.controller import Plants, step_batch  # noqa: E402
 from service.metrics import Metrics  # noqa: E402
 from service.runtime import GCAPolicy, ModelStore  # noqa: E402
 from service.schemas import PlantConfig, StepRequest  # noqa: E402
@@ -209,6 +209,55 @@ def in_process(name: str, n: int, model_dir: Path, synthetic: bool = True) -> di
         "inside_pol_p50": pct([x[1] for x in inside], 50),
         "inside_match_p50": pct([x[2] for x in inside], 50),
     }
+
+
+def in_process_batch(name: str, rounds: int, model_dir: Path, synthetic: bool,
+                     plants_n: int = 16) -> dict:
+    """µs per plant-step of ``plants_n`` plants stepped together (controller.step_batch)
+    and, in the same run and on the same requests, one by one (controller.step)."""
+    sc = load(ROOT / "scenarios" / f"{name}.json")
+    if synthetic:
+        gca_shaped_actor(model_dir / f"gca-{name}.onnx", sc)
+    regs = []
+    for _ in range(2):
+        plants = Plants(scenarios_dir=ROOT / "scenarios", models_dir=model_dir,
+                        model_default="gca-{scenario}.onnx", loss_rates_file="none.json",
+                        models=ModelStore(1), metrics=Metrics())
+        ctls = [plants.put(f"b{i}", PlantConfig(scenario=name, policy="gca"))
+                for i in range(plants_n)]
+        assert all(isinstance(c.policy, GCAPolicy) for c in ctls), "actor did not load"
+        regs.append(ctls)
+    rng = np.random.default_rng(4)
+    reps = [[None] * plants_n for _ in range(2)]
+    batch_us, alone_us = [], []
+    for s in range(rounds + 20):
+        if s % 100 == 0:
+            for ctls in regs:
+                for c in ctls:
+                    c.reset()
+            reps = [[None] * plants_n for _ in range(2)]
+        csi = [csi_draw(rng, sc).tolist() for _ in range(plants_n)]
+        for k, ctls in enumerate(regs):
+            items = []
+            for i, c in enumerate(ctls):
+                rep = reps[k][i]
+                meas, acks = outcome(rep, np.random.default_rng(s * 1000 + i),
+                                     sc.C @ c.x_hat[0]) if rep else ([], [])
+                raw = json.dumps({"slot": s % 100, "csi": csi[i], "measurements": meas,
+                                  "acks": acks}).encode()
+                items.append((c, StepRequest.model_validate_json(raw), raw, None))
+            t0 = time.perf_counter_ns()
+            if k == 0:
+                out = step_batch(items)
+            else:
+                out = [c.step(req, raw) for c, req, raw, _ in items]
+            dt = (time.perf_counter_ns() - t0) / 1e3 / plants_n
+            reps[k] = [json.loads(o[0]) for o in out]
+            if s >= 20:
+                (batch_us if k == 0 else alone_us).append(dt)
+    return {"scenario": name, "plants": plants_n, "rounds": rounds,
+            "batch_p50": pct(batch_us, 50), "alone_p50": pct(alone_us, 50),
+            "ratio": pct(alone_us, 50) / pct(batch_us, 50)}
 
 
 # --------------------------------------------------------------------------- servers
@@ -441,6 +490,21 @@ def report(res: dict) -> str:
             f"{r['match_p50']:.0f} ({r['inside_match_p50']:.0f}) | "
             f"{r['floor']:.0f} | {r['ratio']:.2f} | {r['parse_p50']:.0f} / "
             f"{r['parse_p99']:.0f} |")
+    if res.get("inproc_batch"):
+        lines += [
+            "",
+            "## (a′) In-process, plants stepped together (µs per plant-step)",
+            "",
+            "`controller.step_batch` over 16 plants of one scenario and model (what the HTTP "
+            "front does with the requests of one event-loop iteration) against "
+            "`controller.step` on each of them, on the same requests in the same run.",
+            "",
+            "| scenario | plants | together p50 | one by one p50 | one by one / together |",
+            "|---|---|---|---|---|",
+        ]
+        for r in res["inproc_batch"]:
+            lines.append(f"| {r['scenario']} | {r['plants']} | {r['batch_p50']:.0f} | "
+                         f"{r['alone_p50']:.0f} | {r['ratio']:.2f} |")
     h, c, z = res["http"], res["concurrent"], res.get("zenoh")
     c1 = res.get("concurrent_alone")
     lines += [
@@ -513,6 +577,11 @@ def main(argv=None) -> int:
         for name in ("L5-N5-M5", "L20-N20-M20"):
             res["inproc"].append(in_process(name, n, model_dir, synthetic))
             print(res["inproc"][-1], flush=True)
+        res["inproc_batch"] = []
+        for name in ("L5-N5-M5", "L20-N20-M20"):
+            res["inproc_batch"].append(
+                in_process_batch(name, n // 10, model_dir, synthetic))
+            print(res["inproc_batch"][-1], flush=True)
         sc = load(ROOT / "scenarios" / "L5-N5-M5.json")
         port = free_port()
         zport = None if a.skip_zenoh else free_port()
