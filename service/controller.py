@@ -29,6 +29,7 @@ import numpy as np
 
 from wncs import estimator
 from wncs.cost import aoi_next
+from wncs.mappings import knowledge
 from wncs.matching import from_channels
 from wncs.policies import Observation, PolicyError
 from wncs.scenario import Scenario, ScenarioError, from_dict, load
@@ -539,9 +540,10 @@ def step_batch(items) -> list:
             alone.extend(members)
             continue
         p_ns = time.perf_counter_ns() - t0
+        kappa = knowledge(actor.knowledge, actor.sc, obs.csi)  # κ(G) of all at once
         for k, (i, ctl, op) in enumerate(members):
             try:
-                D, u, m_ns = ctl.policy.match(a_com[k], a_ctrl[k], op.obs.csi[0])
+                D, u, m_ns = ctl.policy.match(a_com[k], a_ctrl[k], op.obs.csi[0], kappa[k])
                 decided.append((i, ctl, op, Decision(D, u, p_ns, m_ns, False)))
             except Exception as e:
                 ctl.abandon(op)

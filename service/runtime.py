@@ -270,11 +270,14 @@ class GCAPolicy:
         D, u, m_ns = self.match(a_com[0], a_ctrl[0], obs.csi[0])
         return D, u, t1 - t0, m_ns
 
-    def match(self, a_com, a_ctrl, csi):
-        """(D, u, matching_ns) of one plant from its actor output a_com (M+N, L), a_ctrl (N,)."""
+    def match(self, a_com, a_ctrl, csi, kappa=None):
+        """(D, u, matching_ns) of one plant from its actor output a_com (M+N, L), a_ctrl (N,);
+        ``kappa`` is κ(G) (M+N, L) when the caller computed it (for several plants at once)."""
         t1 = time.perf_counter_ns()
+        if kappa is None:
+            kappa = knowledge(self.actor.knowledge, self.sc, csi)
         # a_com ⊙ κ(G) in float64, then MBGM; pairs with weight ≤ 1e-6 dropped
-        w = a_com * knowledge(self.actor.knowledge, self.sc, csi)
+        w = a_com * kappa
         D = assign(w, DROP_BELOW)
         t2 = time.perf_counter_ns()
         scheduled = D[self.sc.M :].any(axis=1)
