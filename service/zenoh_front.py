@@ -9,15 +9,21 @@ error reply ``{"status", "detail"}`` for 404/409/422).
 
 zenoh callbacks run on zenoh's threads and only enqueue; one slot task on the
 event loop drains the queue, so controllers are only touched from the loop
-(as by the HTTP routes). Late, duplicate, malformed and unscheduled messages
-are dropped and counted, never fatal.
+(as by the HTTP routes). A callback wakes the slot task only when the queue was
+empty, and the task takes everything queued at once: a slot's packets and CSI,
+which the simulator publishes back to back, cost one wake-up of the loop, not one
+each. Late, duplicate, malformed and unscheduled messages are dropped and
+counted, never fatal.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import json
 import logging
+import math
+import threading
 import time
 from typing import Annotated
 
@@ -65,12 +71,20 @@ def zenoh_config(s: ZenohSettings) -> zenoh.Config:
 class _Pending:
     """Packets of the open slot of one plant, waiting for the next CSI."""
 
-    __slots__ = ("slot", "meas", "acks")
+    __slots__ = ("slot", "meas", "acks", "_sent", "_of")
 
     def __init__(self, slot):
         self.slot = slot
         self.meas: dict[int, float] = {}
         self.acks: set[int] = set()
+        self._sent: list[bool] = []
+        self._of = None
+
+    def sent(self, D_prev) -> list[bool]:  # noqa: N803 - the controller's name
+        """Which devices had a channel in the open slot (read once per assignment)."""
+        if self._of is not D_prev:
+            self._sent, self._of = D_prev.any(axis=1).tolist(), D_prev
+        return self._sent
 
 
 class ZenohFront:
@@ -83,13 +97,18 @@ class ZenohFront:
         self._pub: dict[str, object] = {}
         self._pending: dict[str, _Pending] = {}
         self._task = None
-        self._queue: asyncio.Queue | None = None
+        # what the callbacks handed over, under _lock; _armed: the slot task was woken
+        self._inbox: collections.deque = collections.deque()
+        self._lock = threading.Lock()
+        self._armed = False
+        self._overflow: list[str] = []  # plants of messages refused for a full queue
+        self._wake: asyncio.Event | None = None
         self._loop = None
 
     # ------------------------------------------------------------------ life cycle
     async def start(self):
         self._loop = asyncio.get_running_loop()
-        self._queue = asyncio.Queue(self.settings.queue_size)
+        self._wake = asyncio.Event()
         conf = zenoh_config(self.settings)
         self.session = await asyncio.to_thread(zenoh.open, conf)
         s = self.session
@@ -125,40 +144,51 @@ class ZenohFront:
             self.session = None
 
     # ------------------------------------------------------------------ zenoh threads
-    def _offer(self, item):
-        try:
-            self._queue.put_nowait(item)
-        except asyncio.QueueFull:
-            self._drop(item[1].split("/")[1] if "/" in item[1] else "?", "overflow")
-
     def _on_sample(self, sample):
-        item = ("sample", str(sample.key_expr), sample.payload.to_bytes(), None,
-                time.perf_counter_ns())
-        self._hand_over(item)
+        self._hand_over(("sample", str(sample.key_expr), sample.payload.to_bytes(), None,
+                         time.perf_counter_ns()))
 
     def _on_query(self, query):
         payload = query.payload
-        item = ("query", str(query.key_expr), b"" if payload is None else payload.to_bytes(),
-                query, time.perf_counter_ns())
-        self._hand_over(item)
+        self._hand_over(("query", str(query.key_expr),
+                         b"" if payload is None else payload.to_bytes(), query,
+                         time.perf_counter_ns()))
 
     def _hand_over(self, item):
+        with self._lock:
+            if len(self._inbox) >= self.settings.queue_size:
+                key = item[1]
+                self._overflow.append(key.split("/")[1] if "/" in key else "?")
+            else:
+                self._inbox.append(item)
+            if self._armed:
+                return
+            self._armed = True
         try:
-            self._loop.call_soon_threadsafe(self._offer, item)
+            self._loop.call_soon_threadsafe(self._wake.set)
         except RuntimeError:  # the loop closed while zenoh still delivered (shutdown)
             pass
 
     # ------------------------------------------------------------------ slot task
     async def _slot_task(self):
         while True:
-            kind, key, payload, query, t_recv = await self._queue.get()
-            try:
-                if kind == "query":
-                    self._handle_query(key, payload, query, t_recv)
-                else:
-                    self._handle_sample(key, payload, t_recv)
-            except Exception:  # one bad message must not stop the front
-                log.exception("zenoh message on %s failed", key)
+            await self._wake.wait()
+            self._wake.clear()
+            with self._lock:
+                items = list(self._inbox)
+                self._inbox.clear()
+                overflow, self._overflow = self._overflow, []
+                self._armed = False
+            for plant in overflow:
+                self._drop(plant, "overflow")
+            for kind, key, payload, query, t_recv in items:
+                try:
+                    if kind == "query":
+                        self._handle_query(key, payload, query, t_recv)
+                    else:
+                        self._handle_sample(key, payload, t_recv)
+                except Exception:  # one bad message must not stop the front
+                    log.exception("zenoh message on %s failed", key)
 
     def _drop(self, plant, reason, n=1):
         label = plant if plant in self.svc.plants else "?"
@@ -197,13 +227,13 @@ class ZenohFront:
             return self._drop(plant, "malformed")
         sc = ctl.sc
         if what == "sensor":
-            if not 0 <= idx < sc.M or not ctl.D_prev[idx].any():
+            if not 0 <= idx < sc.M or not pend.sent(ctl.D_prev)[idx]:
                 return self._drop(plant, "unscheduled")
             if idx in pend.meas:
                 return self._drop(plant, "duplicate")
             pend.meas[idx] = msg.value
         else:
-            if not 0 <= idx < sc.N or not ctl.D_prev[sc.M + idx].any():
+            if not 0 <= idx < sc.N or not pend.sent(ctl.D_prev)[sc.M + idx]:
                 return self._drop(plant, "unscheduled")
             if idx in pend.acks:
                 return self._drop(plant, "duplicate")
@@ -234,10 +264,10 @@ class ZenohFront:
             self.svc.store.stepped(ctl)
         self._publish(f"wncs/{plant}/schedule", body)
         sc = ctl.sc
+        sent = ctl.D_prev.any(axis=1).tolist()
         for n in range(sc.N):
-            if ctl.D_prev[sc.M + n].any():
-                cmd = json.dumps({"slot": s, "u": float(ctl.u_prev_tx[n])}).encode()
-                self._publish(f"wncs/{plant}/actuator/{n}/cmd", cmd)
+            if sent[sc.M + n]:
+                self._publish(f"wncs/{plant}/actuator/{n}/cmd", _cmd(s, ctl.u_prev_tx[n]))
 
     def _publish(self, key, payload: bytes):
         pub = self._pub.get(key)
@@ -276,3 +306,12 @@ class ZenohFront:
     @staticmethod
     def _reply_err(query, status, detail):
         query.reply_err(json.dumps({"status": status, "detail": detail}).encode())
+
+
+def _cmd(slot: int, u) -> bytes:
+    """The actuator command's payload, as ``json.dumps({"slot", "u"})`` writes it."""
+    u = float(u)
+    if math.isfinite(u):
+        return f'{{"slot": {slot}, "u": {u!r}}}'.encode()
+    return json.dumps({"slot": slot, "u": u}).encode()
+

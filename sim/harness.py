@@ -30,33 +30,51 @@ class ReplyError(ValueError):
     """A reply that does not fit the plant (wrong slot, shapes, channels)."""
 
 
-def parse_reply(reply: dict, slot: int, sc: Scenario):
-    """Assignment D (M+N, L) and commands u (N,) from a step reply; raises ReplyError."""
+def reply_channels(reply: dict, slot: int, M: int, N: int, L: int):
+    """Channel per device (−1 none, sensors first) and commands u from a step reply.
+
+    Plain Python on the reply's lists (a reply is a few dozen numbers: numpy would
+    cost more than it saves). Raises ReplyError.
+
+    Returns
+    -------
+    chans : list (M+N) of int
+    u : list (N) of float
+        0.0 for an actuator without a command.
+    j_est : float
+        The reply's x̂ᵀQx̂ + Tr(QP) (nan where it does not say).
+    """
     try:
         if reply["slot"] != slot:
             raise ReplyError(f"reply for slot {reply['slot']}, expected {slot}")
         ch = list(reply["sensor_channels"]) + list(reply["actuator_channels"])
-        if len(ch) != sc.D:
-            raise ReplyError(f"{len(ch)} channel entries, expected M+N = {sc.D}")
-        chans = np.array([-1 if c is None else int(c) for c in ch])
-        if np.any(chans >= sc.L) or np.any(chans < -1):
+        if len(ch) != M + N:
+            raise ReplyError(f"{len(ch)} channel entries, expected M+N = {M + N}")
+        chans = [-1 if c is None else int(c) for c in ch]
+        if max(chans) >= L or min(chans) < -1:
             raise ReplyError("channel index out of range")
-        used = chans[chans >= 0]
-        if used.size != np.unique(used).size:
+        used = [c for c in chans if c >= 0]
+        if len(set(used)) != len(used):
             raise ReplyError("two devices on one channel")
-        u = np.zeros(sc.N)
+        u = [0.0] * N
         for c in reply["commands"]:
             n = int(c["actuator"])
-            if not 0 <= n < sc.N or chans[sc.M + n] < 0:
+            if not 0 <= n < N or chans[M + n] < 0:
                 raise ReplyError(f"command for actuator {n}, which has no channel")
             u[n] = float(c["u"])
         est = reply.get("estimate") or {}
         j_est = float(est.get("state_cost", np.nan)) + float(est.get("estimation_cost", np.nan))
-        return from_channels(chans, sc.L), u, j_est
+        return chans, u, j_est
     except (KeyError, TypeError, ValueError) as e:
         if isinstance(e, ReplyError):
             raise
         raise ReplyError(f"malformed reply ({type(e).__name__}: {e})") from None
+
+
+def parse_reply(reply: dict, slot: int, sc: Scenario):
+    """Assignment D (M+N, L) and commands u (N,) from a step reply; raises ReplyError."""
+    chans, u, j_est = reply_channels(reply, slot, sc.M, sc.N, sc.L)
+    return from_channels(np.array(chans), sc.L), np.array(u), j_est
 
 
 def play_slot(radio: PlantRadio, D, u):
@@ -73,9 +91,9 @@ def play_slot(radio: PlantRadio, D, u):
     delivered, _, y = radio.transmit(D)
     acked = delivered[:, M:]
     u_rx = np.where(acked, u, 0.0)
-    meas = [[{"sensor": int(m), "value": float(y[i, m])} for m in np.flatnonzero(row[:M])]
-            for i, row in enumerate(delivered)]
-    acks = [[int(n) for n in np.flatnonzero(row)] for row in acked]
+    meas = [[{"sensor": m, "value": yi[m]} for m in range(M) if row[m]]
+            for row, yi in zip(delivered.tolist(), y.tolist(), strict=True)]
+    acks = [[n for n, a in enumerate(row) if a] for row in acked.tolist()]
     return u_rx, meas, acks
 
 

@@ -1,29 +1,40 @@
 """Load test: ramp the number of plants against one service until deadlines go.
 
-Each plant has its own id, devices and radio. Plants are spread over worker
-processes; each worker drives its plants with asyncio over raw keep-alive
-HTTP/1.1 connections (one per plant), or over zenoh with one publisher per
-device (a plant is created over HTTP first), paced at the slot period; the
-plants' slot phases are spread evenly over the period, as independent plants'
-clocks are (over zenoh, one phase per worker). A step
-counts as a deadline miss when its reply comes later than the slot budget or
-says ``deadline_met: false``. The capacity is the largest plant
-count whose misses stay at or below 0.1 % and whose p99 latency stays within
-the slot. Loopback only; every stage is bounded in slots and time.
+Each plant has its own id, devices, random streams and connection. Plants are
+spread over worker processes; in a worker, up to ``PER_PHASE`` plants share a
+slot phase and one batched radio (each plant still draws from its own episode's
+streams, so its trajectory is the one ``sim run`` gives that episode), and the
+groups' phases are spread evenly over the period, as independent plants'
+clocks are. Over HTTP each plant has a raw keep-alive HTTP/1.1 connection; over
+zenoh every device publishes or subscribes on its own key (a plant is created
+over HTTP first). The generator is kept lean so that it is not what saturates:
+a worker wakes once per group and slot, request bodies are written as text,
+replies are read with plain Python, and HTTP replies are timed by the kernel's
+receive timestamp (the latency is the service's and the network's, not the
+generator's). A step counts as a deadline miss when its reply comes later than
+the slot budget or says ``deadline_met: false``. The capacity is the largest
+plant count whose misses stay at or below 0.1 % and whose p99 latency stays
+within the slot. Loopback only; every stage is bounded in slots and time.
 """
 
 from __future__ import annotations
 
-import asyncio
+import collections
+import gc
 import json
 import multiprocessing as mp
 import os
 import resource
+import socket
+import struct
 import time
 
 import numpy as np
 
 MISS_LIMIT = 0.001
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux; absent: read time instead
+_TIMESPEC = struct.Struct("qq")
+_ANC = socket.CMSG_SPACE(_TIMESPEC.size)
 
 
 def _cpu_s(pid: int | None = None) -> float:
@@ -39,119 +50,357 @@ def _cpu_s(pid: int | None = None) -> float:
         return float("nan")
 
 
-async def _http_plant(host, port, pid, sc, seed, episode, slots, slot_s, t0, out, token,
-                      phase=0.0):
-    from .env import EVAL, PlantRadio
-    from .harness import parse_reply, play_slot
+PER_PHASE = 4  # plants of a worker that share a slot phase (and one batched radio)
 
-    radio = PlantRadio(sc, 1)
-    radio.reset(seed, [episode], EVAL)
-    reader, writer = await asyncio.open_connection(host, port)
+
+class _Slotted:
+    """Plants of one worker that share a slot phase: one batched radio, their bodies as text.
+
+    Each plant keeps its own random streams (episode ``ep`` of ``seed``), so its
+    trajectory is the one ``sim run`` gives that episode; the radio's work for a
+    slot is done once for the group, when its next slot opens.
+    """
+
+    def __init__(self, sc, seed, plants, phase):
+        from .env import EVAL, PlantRadio
+
+        self.sc = sc
+        self.n = len(plants)
+        self.ids = [pid for _, pid in plants]
+        self.radio = PlantRadio(sc, self.n)
+        self.radio.reset(seed, [ep for ep, _ in plants], EVAL)
+        self.phase = phase
+        self.s = -1  # the slot open now
+        self.level = [repr(float(g)) for g in sc.gains]  # JSON text of each gain level
+        self.chans = np.full((self.n, sc.D), -1)
+        self.u = np.zeros((self.n, sc.N))
+        self.meas = [[] for _ in range(self.n)]
+        self.acks = [[] for _ in range(self.n)]
+
+    def csi_texts(self) -> list[str]:
+        """G(t) of every plant as JSON text (each gain exactly as json.dumps writes it)."""
+        level, L = self.level, self.sc.L
+        out = []
+        for h in self.radio.h.reshape(self.n, -1).tolist():
+            cells = [level[k] for k in h]
+            out.append("[[" + "], [".join([", ".join(cells[a:a + L])
+                                           for a in range(0, len(cells), L)]) + "]]")
+        return out
+
+    def bodies(self, s: int) -> list[bytes]:
+        """The step bodies of slot s: G(s) and what got through in slot s−1."""
+        out = []
+        for csi, meas, acks in zip(self.csi_texts(), self.meas, self.acks, strict=True):
+            m = ", ".join([f'{{"sensor": {x["sensor"]}, "value": {x["value"]!r}}}' for x in meas])
+            out.append(f'{{"slot": {s}, "csi": {csi}, "measurements": [{m}], "acks": '
+                       f'[{", ".join(map(str, acks))}]}}'.encode())
+        return out
+
+    def take(self, i: int, chans, u) -> None:
+        self.chans[i] = chans
+        self.u[i] = u
+
+    def close_slot(self) -> None:
+        """Play the slot under the replies taken (a plant without one: nobody sends)."""
+        from wncs.matching import from_channels
+
+        from .harness import play_slot
+
+        u_rx, self.meas, self.acks = play_slot(self.radio, from_channels(self.chans, self.sc.L),
+                                               self.u)
+        self.radio.advance(u_rx)
+        self.chans.fill(-1)
+        self.u.fill(0.0)
+
+
+class _Conn:
+    """One plant's keep-alive HTTP/1.1 connection: requests written whole, replies parsed
+    from the bytes as they come (Content-Length framing, as the service answers)."""
+
+    __slots__ = ("addr", "sock", "buf", "head", "out")
+
+    def __init__(self, host, port, head: bytes):
+        self.addr = (host, port)
+        self.head = head  # request line and headers up to "Content-Length: "
+        self.sock = None
+        self.buf = b""
+        self.out = collections.deque()  # (slot, time sent) of the requests not answered
+
+    def open(self):
+        self.sock = socket.create_connection(self.addr, timeout=5.0)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.buf = b""
+        self.out.clear()
+
+    def paced(self):
+        """Non-blocking, with the kernel's receive time of what is read."""
+        self.sock.setblocking(False)
+        self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+
+    def reopen(self):
+        self.close()
+        try:
+            self.open()
+            self.paced()
+        except OSError:
+            self.close()
+
+    def close(self):
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+        self.out.clear()
+
+    def send(self, slot: int, body: bytes) -> bool:
+        """Send a step request (False when the connection is gone: it is made anew)."""
+        if self.sock is None:
+            self.reopen()
+            return False
+        try:
+            self.sock.sendall(self.head + b"%d\r\n\r\n" % len(body) + body)
+        except OSError:
+            self.reopen()
+            return False
+        self.out.append((slot, time.time()))
+        return True
+
+    def read(self) -> list[tuple[int, bytes, float]]:
+        """(status, payload, time received) of the replies completed by what has come."""
+        if self.sock is None:
+            return []
+        got = []
+        while len(got) < len(self.out):  # no more replies are owed: no read to find that
+            try:
+                data, anc, _, _ = self.sock.recvmsg(65536, _ANC)
+            except BlockingIOError:
+                return got
+            if not data:
+                raise ConnectionResetError("the service closed the connection")
+            t_rx = time.time()
+            for level, kind, raw in anc:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
+                    sec, nsec = _TIMESPEC.unpack_from(raw)
+                    t_rx = sec + nsec * 1e-9
+            got += [(status, payload, t_rx) for status, payload in self.replies(data)]
+        return got
+
+    def replies(self, data: bytes) -> list[tuple[int, bytes]]:
+        """(status, payload) of every reply that ``data`` completes."""
+        buf = self.buf + data
+        out = []
+        while True:
+            i = buf.find(b"\r\n\r\n")
+            if i < 0:
+                break
+            head = buf[:i].lower()
+            length = 0
+            j = head.find(b"\r\ncontent-length:")
+            if j >= 0:
+                e = head.find(b"\r\n", j + 2)
+                length = int(head[j + 17:e if e >= 0 else i])
+            if len(buf) < i + 4 + length:
+                break
+            out.append((int(head[9:12]), buf[i + 4:i + 4 + length]))
+            buf = buf[i + 4 + length:]
+        self.buf = buf
+        return out
+
+    def call(self, body: bytes) -> tuple[int, bytes]:
+        """A blocking request (plant creation, before the paced loop)."""
+        self.sock.sendall(self.head + b"%d\r\n\r\n" % len(body) + body)
+        while True:
+            data = self.sock.recv(65536)
+            if not data:
+                raise ConnectionError("the service closed the connection")
+            got = self.replies(data)
+            if got:
+                return got[0]
+
+
+def _http_worker(host, port, plant_ids, sc, policy, seed, slots, slot_ms, t0, token, phases):
+    """Plants of one worker over HTTP, one keep-alive connection each, paced at the slot.
+
+    The worker wakes once per group and slot: slot s of a group opens at
+    t0 + (s + phase)·T, which is also slot s−1's deadline. It then reads what the
+    connections hold — each reply timed by the kernel's receive timestamp, so the
+    latency is the service's and the network's, not this loop's — plays slot s−1
+    from the replies in time (a plant without one missed it: its devices stay
+    silent), and sends every plant's request for slot s. A request goes out on time
+    even when the last reply is late (HTTP/1.1 pipelining); the late reply is timed
+    and dropped when it comes.
+    """
+    import json
+
+    from .harness import ReplyError, reply_channels
+
+    slot_s = slot_ms / 1e3
     auth = f"Authorization: Bearer {token}\r\n" if token else ""
 
-    async def call(method, path, body):
-        data = json.dumps(body).encode()
-        writer.write(f"{method} {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: "
-                     f"application/json\r\n{auth}Content-Length: {len(data)}\r\n\r\n".encode()
-                     + data)
-        status = int((await reader.readline()).split()[1])
-        length = 0
-        while True:
-            line = await reader.readline()
-            if line in (b"\r\n", b""):
-                break
-            k, _, v = line.decode().partition(":")
-            if k.lower() == "content-length":
-                length = int(v)
-        payload = await reader.readexactly(length)
-        if status >= 400:
-            raise RuntimeError(f"HTTP {status}: {payload[:200]!r}")
-        return json.loads(payload)
+    def head(method, path):
+        return (f"{method} {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n"
+                f"{auth}Content-Length: ").encode()
 
-    await call("PUT", f"/v1/plants/{pid}", {"scenario": sc.name, "policy": out["policy"],
-                                            "seed": seed, "slot_ms": slot_s * 1e3})
-    meas, acks = [], []
-    lat = []
-    misses = errors = 0
-    t0 += phase * slot_s  # plants' slots are not aligned with each other
-    for s in range(slots):
-        wait = t0 + s * slot_s - time.perf_counter()
-        if wait > 0:
-            await asyncio.sleep(wait)
-        body = {"slot": s, "csi": radio.csi[0].tolist(), "measurements": meas, "acks": acks}
-        ts = time.perf_counter()
-        D = np.zeros((1, sc.D, sc.L), dtype=bool)
-        u = np.zeros((1, sc.N))
-        try:
-            rep = await call("POST", f"/v1/plants/{pid}/step", body)
-        except Exception:  # the connection is unusable: a missed slot, then a new one
-            errors += 1
-            writer.close()
-            reader, writer = await asyncio.open_connection(host, port)
-            rep = None
-        try:
-            if rep is None:
-                raise ValueError("no reply")
-            dt = time.perf_counter() - ts
-            D[0], u[0], _ = parse_reply(rep, s, sc)
-        except ValueError:  # no reply, or one that does not fit the plant
-            D[0], u[0] = False, 0.0
-        else:
-            lat.append(dt * 1e3)
-            if dt > slot_s or not rep.get("deadline_met", True):
+    spec = json.dumps({"scenario": sc.name, "policy": policy, "seed": seed,
+                       "slot_ms": slot_ms}).encode()
+    groups = _phase_groups(plant_ids, phases, sc, seed)
+    for g in groups:
+        g.conns = []
+        for pid in g.ids:
+            c = _Conn(host, port, head("PUT", f"/v1/plants/{pid}"))
+            c.open()
+            status, payload = c.call(spec)
+            if status >= 400:
+                raise RuntimeError(f"HTTP {status}: {payload[:200]!r}")
+            c.head = head("POST", f"/v1/plants/{pid}/step")
+            c.paced()
+            g.conns.append(c)
+    lat, misses, errors = [], 0, 0
+
+    def gather(g):
+        """Take the replies in; returns the plants that answered the open slot in time."""
+        nonlocal errors, misses
+        for i, c in enumerate(g.conns):
+            try:
+                got = c.read()
+            except OSError:  # the connection is gone: its slots are missed, then a new one
+                errors += 1
+                c.reopen()
+                continue
+            for status, payload, t_rx in got:
+                slot, t_tx = c.out.popleft()
+                dt = t_rx - t_tx
+                lat.append(dt * 1e3)
+                if slot != g.s:
+                    continue  # the late reply of a slot already closed (counted then)
+                try:
+                    if status >= 400:
+                        raise ReplyError(f"HTTP {status}")
+                    rep = json.loads(payload)
+                    chans, u, _ = reply_channels(rep, slot, sc.M, sc.N, sc.L)
+                except ValueError:  # refused, not JSON, or a reply that does not fit
+                    errors += 1
+                    continue
+                if dt > slot_s or not rep.get("deadline_met", True):
+                    misses += 1
+                g.take(i, chans, u)
+            if c.out and c.out[-1][0] == g.s:  # no reply by the deadline: missed
                 misses += 1
-        u_rx, (meas,), (acks,) = play_slot(radio, D, u)
-        radio.advance(u_rx)
-    writer.close()
+
+    due = [t0 + g.phase * slot_s for g in groups]
+    inf = float("inf")
+    while True:
+        j = min(range(len(groups)), key=due.__getitem__)
+        if due[j] == inf:
+            break
+        wait = due[j] - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        g = groups[j]
+        if g.s >= 0:
+            gather(g)
+            g.close_slot()
+        g.s += 1
+        if g.s >= slots:
+            due[j] = inf
+            continue
+        for c, body in zip(g.conns, g.bodies(g.s), strict=True):
+            if len(c.out) >= 2 or not c.send(g.s, body):  # hopelessly behind, or no link
+                errors += 1
+        due[j] += slot_s
+    for g in groups:
+        for c in g.conns:
+            c.close()
     return lat, misses, errors
 
 
-def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0):
-    """Plants of one worker over zenoh: every device on its own key, paced at the slot."""
-    from .env import EVAL, PlantRadio
-    from .harness import parse_reply, play_slot
+def _phase_groups(plant_ids, phases, sc, seed):
+    """The worker's plants in groups of at most PER_PHASE with one phase each."""
+    by_phase: dict[float, list] = {}
+    for pl, ph in zip(plant_ids, phases, strict=True):
+        by_phase.setdefault(ph, []).append(pl)
+    groups = []
+    for ph, members in sorted(by_phase.items()):
+        for a in range(0, len(members), PER_PHASE):
+            part = members[a:a + PER_PHASE]
+            groups.append(_Slotted(sc, seed, part, ph))
+    return groups
+
+
+def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0, phases):
+    """Plants of one worker over zenoh: every device on its own key, paced at the slot.
+
+    The main thread only wakes to open slots: the transport's callbacks gather the
+    schedules and commands, and a group's slot s is played from what had come when
+    slot s+1 opens (later is missed: the actuators apply nothing).
+    """
+    from .harness import ReplyError, reply_channels
     from .transports import ZenohTransport
 
     tr = ZenohTransport(connect, create_url=url)
-    n = len(plant_ids)
-    radio = PlantRadio(sc, n)
-    radio.reset(seed, [ep for ep, _ in plant_ids], EVAL)
     for _, pid in plant_ids:
         tr.create(pid, {"scenario": sc.name, "policy": policy, "seed": seed,
-                        "slot_ms": slot_ms}, sc.M, sc.N)
+                        "slot_ms": slot_ms}, sc.M, sc.N, settle_s=0.0)
+    time.sleep(0.2)  # let the declarations reach the router
     slot_s = slot_ms / 1e3
     t0 = max(t0, time.perf_counter() + 0.1)
-    meas = [[] for _ in range(n)]
-    acks = [[] for _ in range(n)]
+    groups = _phase_groups(plant_ids, phases, sc, seed)
     lat, misses, errors = [], 0, 0
-    for s in range(slots):
-        start = t0 + s * slot_s
-        wait = start - time.perf_counter()
+    for g in groups:
+        g.sent = [0.0] * g.n
+    due = [t0 + g.phase * slot_s for g in groups]
+    inf = float("inf")
+    while True:
+        j = min(range(len(groups)), key=due.__getitem__)
+        if due[j] == inf:
+            break
+        wait = due[j] - time.perf_counter()
         if wait > 0:
             time.sleep(wait)
-        csi = radio.csi
-        sent = []
-        for i, (_, pid) in enumerate(plant_ids):
-            tr.send(pid, {"slot": s, "csi": csi[i].tolist(), "measurements": meas[i],
-                          "acks": acks[i]})
-            sent.append(time.perf_counter())
-        D = np.zeros((n, sc.D, sc.L), dtype=bool)
-        u = np.zeros((n, sc.N))
-        for i, (_, pid) in enumerate(plant_ids):
-            try:
-                rep = tr.receive(pid, s, max(0.0, start + slot_s - time.perf_counter()))
-                D[i], u[i], _ = parse_reply(rep, s, sc)
-            except Exception:
-                misses += 1
-                D[i], u[i] = False, 0.0
-                continue
-            lat.append((time.perf_counter() - sent[i]) * 1e3)
-            if not rep.get("deadline_met", True):
-                misses += 1
-        u_rx, meas, acks = play_slot(radio, D, u)
-        radio.advance(u_rx)
+        g = groups[j]
+        if g.s >= 0:  # close slot s with what has come by now
+            for i, pid in enumerate(g.ids):
+                got = tr.collect(pid, g.s)
+                if got is None:
+                    misses += 1
+                    continue
+                rep, t_done = got
+                try:
+                    chans, u, _ = reply_channels(rep, g.s, sc.M, sc.N, sc.L)
+                except ReplyError:
+                    errors += 1
+                    continue
+                lat.append((t_done - g.sent[i]) * 1e3)
+                if not rep.get("deadline_met", True):
+                    misses += 1
+                g.take(i, chans, u)
+            g.close_slot()
+        g.s += 1
+        if g.s >= slots:
+            due[j] = inf
+            continue
+        for i, (pid, csi, meas, acks) in enumerate(zip(g.ids, g.csi_texts(), g.meas, g.acks,
+                                                        strict=True)):
+            g.sent[i] = time.perf_counter()
+            tr.send_text(pid, g.s, csi, meas, acks)
+        due[j] += slot_s
     tr.close()
     return lat, misses, errors
+
+
+_SCENARIOS: dict = {}  # loaded once in the parent; forked workers find them here
+
+
+def _prepare(scenario_path, connect) -> None:
+    """Imports and the scenario, in the parent: each worker forks with them done."""
+    from wncs import matching  # noqa: F401
+    from wncs.scenario import load
+
+    from . import env, harness, transports  # noqa: F401
+
+    if connect:
+        import zenoh  # noqa: F401
+    if scenario_path not in _SCENARIOS:
+        _SCENARIOS[scenario_path] = load(scenario_path)
 
 
 def _worker(args):
@@ -159,29 +408,18 @@ def _worker(args):
      connect, phases) = args
     from wncs.scenario import load
 
-    sc = load(scenario_path)
+    sc = _SCENARIOS.get(scenario_path) or load(scenario_path)
+    gc.freeze()  # what the parent built stays out of the collector's way
     c0 = _cpu_s()
     if connect:
         lat, misses, errors = _zenoh_worker(connect, f"http://{host}:{port}", plant_ids, sc,
-                                            policy, seed, slots, slot_ms,
-                                            t0 + phases[0] * slot_ms / 1e3)
-        return lat, misses, errors, _cpu_s() - c0
-
-    async def main():
-        out = {"policy": policy}
-        tasks = [_http_plant(host, port, pid, sc, seed, ep, slots, slot_ms / 1e3, t0, out, token,
-                             phase) for (ep, pid), phase in zip(plant_ids, phases, strict=True)]
-        return await asyncio.gather(*tasks, return_exceptions=True)
-
-    res = asyncio.run(main())
-    lat, misses, errors = [], 0, 0
-    for r in res:
-        if isinstance(r, BaseException):
-            errors += slots
-            continue
-        lat += r[0]
-        misses += r[1]
-        errors += r[2]
+                                            policy, seed, slots, slot_ms, t0, phases)
+    else:
+        try:
+            lat, misses, errors = _http_worker(host, port, plant_ids, sc, policy, seed, slots,
+                                               slot_ms, t0, token, phases)
+        except (OSError, RuntimeError):  # the plants could not be created: all missed
+            lat, misses, errors = [], 0, slots * len(plant_ids)
     return lat, misses, errors, _cpu_s() - c0
 
 
@@ -190,11 +428,16 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
     """Run one load stage of ``n_plants`` plants for ``slots`` slots; returns its figures."""
     workers = max(1, min(workers, n_plants))
     groups = [[] for _ in range(workers)]
-    phases = [[] for _ in range(workers)]
     for i in range(n_plants):
         groups[i % workers].append((offset + i, f"load{offset + i}"))
-        # slot phases spread evenly over the period (zenoh: one phase per worker)
-        phases[i % workers].append(i / n_plants if connect is None else (i % workers) / workers)
+    # PER_PHASE plants of a worker share a phase; the phases of all workers' groups are
+    # spread evenly over the period, interleaved across workers
+    per_worker = -(-len(groups[0]) // PER_PHASE)
+    phases = [[((k // PER_PHASE) * workers + w) / (per_worker * workers) for k in range(len(g))]
+              for w, g in enumerate(groups)]
+    _prepare(scenario_path, connect)
+    # forked workers start with the imports done; this process must not have a zenoh
+    # session open (zenoh's runtime does not survive a fork)
     t0 = time.perf_counter() + 0.5 + 0.02 * n_plants  # time for every plant to be created
     svc0 = _cpu_s(service_pid) if service_pid else float("nan")
     w0 = time.perf_counter()

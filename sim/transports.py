@@ -201,10 +201,13 @@ class ZenohTransport:
         self.lockstep_timeout_s = lockstep_timeout_s
         self._plants = {}
 
-    def create(self, plant_id: str, spec: dict, M: int, N: int):
-        """Create the plant over HTTP (when ``create_url`` is set) and open its device keys."""
+    def create(self, plant_id: str, spec: dict, M: int, N: int, settle_s: float = 0.2):
+        """Create the plant over HTTP (when ``create_url`` is set) and open its device keys
+        (then wait ``settle_s`` for the declarations to reach the router)."""
         out = self.http.create(plant_id, spec) if self.http else None
         self._open(plant_id, N, M)
+        if settle_s:
+            time.sleep(settle_s)
         return out
 
     def state(self, plant_id: str) -> dict:
@@ -219,37 +222,54 @@ class ZenohTransport:
 
     def _open(self, plant_id, N, M):
         z = self.session
-        st = {"cond": threading.Condition(), "schedule": {}, "cmd": {}, "pub": {}}
+        # per slot: the schedule, the commands by actuator, and when the last of them came
+        st = {"cond": threading.Condition(), "schedule": {}, "cmd": {}, "done": {}, "pub": {}}
         key = f"wncs/{plant_id}"
+        cond, schedules, cmds, done = st["cond"], st["schedule"], st["cmd"], st["done"]
+        loads, now = json.loads, time.perf_counter
+
+        def complete(slot):  # under cond: the schedule and every command it announced
+            sched = schedules.get(slot)
+            if sched is None or slot in done:
+                return
+            got = cmds.get(slot, ())
+            try:
+                if not all(c["actuator"] in got for c in sched.get("commands", ())):
+                    return
+            except (TypeError, KeyError, AttributeError):
+                pass  # a schedule that does not parse: the harness reports it
+            done[slot] = now()
+            cond.notify_all()
 
         def on_schedule(sample):
             try:
-                msg = json.loads(sample.payload.to_bytes())
-            except ValueError:
+                msg = loads(sample.payload.to_bytes())
+                slot = msg.get("slot")
+            except (ValueError, AttributeError):
                 return
-            with st["cond"]:
-                st["schedule"][msg.get("slot")] = msg
-                st["cond"].notify_all()
+            with cond:
+                schedules[slot] = msg
+                complete(slot)
 
         def on_cmd(n):
             def cb(sample):
                 try:
-                    msg = json.loads(sample.payload.to_bytes())
-                except ValueError:
+                    msg = loads(sample.payload.to_bytes())
+                    slot, u = msg.get("slot"), float(msg["u"])
+                except (ValueError, AttributeError, KeyError, TypeError):
                     return
-                with st["cond"]:
-                    st["cmd"].setdefault(msg.get("slot"), {})[n] = float(msg["u"])
-                    st["cond"].notify_all()
+                with cond:
+                    cmds.setdefault(slot, {})[n] = u
+                    complete(slot)
             return cb
 
-        st["subs"] = [z.declare_subscriber(f"{key}/schedule", on_schedule)]
-        st["subs"] += [z.declare_subscriber(f"{key}/actuator/{n}/cmd", on_cmd(n))
+        st["subs"] = [z.declare_subscriber(f"{key}/schedule", _direct(on_schedule))]
+        st["subs"] += [z.declare_subscriber(f"{key}/actuator/{n}/cmd", _direct(on_cmd(n)))
                        for n in range(N)]
         st["pub"]["csi"] = z.declare_publisher(f"{key}/csi")
         st["pub"]["sensor"] = [z.declare_publisher(f"{key}/sensor/{m}") for m in range(M)]
         st["pub"]["ack"] = [z.declare_publisher(f"{key}/ack/{n}") for n in range(N)]
         self._plants[plant_id] = st
-        time.sleep(0.2)  # let the declarations reach the router
 
     def step(self, plant_id: str, body: dict, deadline_s: float, duplicate=False, late=False):
         self.send(plant_id, body, duplicate, late)
@@ -274,34 +294,64 @@ class ZenohTransport:
             for _ in range(times):
                 st["pub"]["csi"].put(csi)
 
+    def send_text(self, plant_id: str, s: int, csi: str, measurements, acks):
+        """:meth:`send` for a load generator: the CSI already JSON text, no faults."""
+        pub = self._plants[plant_id]["pub"]
+        sensor, ack = pub["sensor"], pub["ack"]
+        for m in measurements:
+            sensor[m["sensor"]].put(f'{{"slot": {s - 1}, "value": {m["value"]!r}}}')
+        if acks:
+            msg = f'{{"slot": {s - 1}}}'
+            for n in acks:
+                ack[n].put(msg)
+        pub["csi"].put(f'{{"slot": {s}, "csi": {csi}}}')
+
+    def _take(self, st, s: int):
+        """Slot s's schedule with the commands the actuators got (under cond); drop older."""
+        sched = st["schedule"].pop(s)
+        cmds = st["cmd"].pop(s, {})
+        t_done = st["done"].pop(s)
+        for d in (st["schedule"], st["cmd"], st["done"]):
+            for old in [k for k in d if not isinstance(k, int) or k < s]:
+                del d[old]
+        # actuators act on the commands they received on their own keys
+        sched = dict(sched)
+        sched["commands"] = [{"actuator": n, "u": u} for n, u in sorted(cmds.items())]
+        return sched, t_done
+
+    def collect(self, plant_id: str, s: int):
+        """(reply, the time its last part came) of slot s if it is all in, else None."""
+        st = self._plants[plant_id]
+        with st["cond"]:
+            return self._take(st, s) if s in st["done"] else None
+
     def receive(self, plant_id: str, s: int, wait: float):
         """The schedule of slot s with the commands the actuators got, within ``wait`` s."""
         st = self._plants[plant_id]
         end = time.perf_counter() + wait
         with st["cond"]:
-            while True:
-                sched = st["schedule"].get(s)
-                if sched is not None:
-                    need = [c["actuator"] for c in sched.get("commands", [])]
-                    got = st["cmd"].get(s, {})
-                    if all(n in got for n in need):
-                        break
+            while s not in st["done"]:
                 left = end - time.perf_counter()
                 if left <= 0:
                     raise TransportError(f"slot {s}: no schedule and commands within "
                                          f"{wait * 1e3:.1f} ms")
                 st["cond"].wait(left)
-            st["schedule"].pop(s, None)
-            cmds = st["cmd"].pop(s, {})
-            for old in [k for k in st["schedule"] if k is not None and k < s]:
-                st["schedule"].pop(old)
-        # actuators act on the commands they received on their own keys
-        sched = dict(sched)
-        sched["commands"] = [{"actuator": n, "u": u} for n, u in sorted(cmds.items())]
-        return sched
+            return self._take(st, s)[0]
 
     def close(self):
         for st in self._plants.values():
             for s in st["subs"]:
                 s.undeclare()
         self.session.close()
+
+
+def _direct(callback):
+    """A zenoh callback run on the thread that received the sample: zenoh-python's
+    default hands every sample to a Python thread of its subscriber first, a thread
+    switch per message that costs more than these callbacks (which only take a lock)."""
+    import zenoh
+
+    try:
+        return zenoh.handlers.Callback(callback, indirect=False)
+    except (AttributeError, TypeError):  # a zenoh without the option
+        return callback

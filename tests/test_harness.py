@@ -277,3 +277,100 @@ def test_restart_mid_run_restores_state():
     # counters read before the kill and from the new process: the step that carried packets
     # the restored plant did not schedule (restored before slot 34) is refused, at most once
     assert rep["dropped_note"] is None and rep["dropped"] <= 1
+
+
+# --------------------------------------------------------------------------- load generator
+
+
+def test_load_bodies_are_the_harness_bodies_as_text(sc):
+    """The generator's JSON text reads back as the body the harness sends, floats exact."""
+    from sim.env import EVAL, PlantRadio
+    from sim.harness import play_slot
+    from sim.load import _Slotted
+    from wncs.matching import from_channels
+
+    g = _Slotted(sc, 0, [(3, "a"), (7, "b")], 0.0)
+    ref = PlantRadio(sc, 2)
+    ref.reset(0, [3, 7], EVAL)
+    rng = np.random.default_rng(0)
+    meas, acks = [[], []], [[], []]
+    for s in range(25):
+        texts = [json.loads(b) for b in g.bodies(s)]
+        csi = ref.csi
+        for i in range(2):
+            want = {"slot": s, "csi": csi[i].tolist(), "measurements": meas[i], "acks": acks[i]}
+            assert texts[i] == want
+        assert g.csi_texts()[0] == json.dumps(csi[0].tolist())
+        chans = np.full((2, sc.D), -1)
+        for i in range(2):  # a random assignment, one device per channel
+            dev = rng.permutation(sc.D)[:sc.L]
+            chans[i, dev] = np.arange(sc.L)
+        u = rng.standard_normal((2, sc.N))
+        for i in range(2):
+            g.take(i, chans[i], u[i])
+        g.close_slot()
+        u_rx, meas, acks = play_slot(ref, from_channels(chans, sc.L), u)
+        ref.advance(u_rx)
+        np.testing.assert_array_equal(g.radio.x, ref.x)
+        np.testing.assert_array_equal(g.radio.h, ref.h)
+
+
+def test_load_groups_keep_each_plant_episode(sc):
+    """A plant's streams are its own episode's, whatever group it lands in."""
+    from sim.load import _phase_groups
+
+    plants = [(10 + i, f"p{i}") for i in range(6)]
+    groups = _phase_groups(plants, [0.0] * 5 + [0.5], sc, 4)
+    assert [g.ids for g in groups] == [["p0", "p1", "p2", "p3"], ["p4"], ["p5"]]
+    assert [g.phase for g in groups] == [0.0, 0.0, 0.5]
+    alone = BatchedEnv(sc, 1)
+    alone.reset(4, [15])
+    np.testing.assert_array_equal(groups[2].radio.h[0], alone.h[0])
+
+
+def test_load_connection_frames_replies_split_and_pipelined():
+    from sim.load import _Conn
+
+    c = _Conn("127.0.0.1", 1, b"")
+    one = b'HTTP/1.1 200 OK\r\ncontent-type: application/json\r\nContent-Length: 8\r\n\r\n{"a": 1}'
+    two = b"HTTP/1.1 409 Conflict\r\nContent-Length: 2\r\n\r\n{}"
+    data = one + two
+    assert c.replies(data[:30]) == []
+    assert c.replies(data[30:len(one) + 5]) == [(200, b'{"a": 1}')]
+    assert c.replies(data[len(one) + 5:]) == [(409, b"{}")]
+    assert c.buf == b""
+
+
+def test_reply_channels_matches_parse_reply(sc):
+    from sim.harness import reply_channels
+
+    rep = {"slot": 3, "sensor_channels": [0, None, 4, None, None],
+           "actuator_channels": [None, 1, None, 2, None],
+           "commands": [{"actuator": 1, "u": 0.5}, {"actuator": 3, "u": -1.25}],
+           "estimate": {"state_cost": 1.0, "estimation_cost": 2.0}}
+    chans, u, j = reply_channels(rep, 3, sc.M, sc.N, sc.L)
+    assert chans == [0, -1, 4, -1, -1, -1, 1, -1, 2, -1] and u == [0, 0.5, 0, -1.25, 0]
+    D, uu, jj = parse_reply(rep, 3, sc)
+    assert D.sum() == 4 and D[2, 4] and D[sc.M + 3, 2] and list(uu) == u and jj == j == 3.0
+    with pytest.raises(ReplyError, match="out of range"):
+        reply_channels({**rep, "sensor_channels": [5, None, None, None, None]}, 3, sc.M, sc.N,
+                       sc.L)
+    with pytest.raises(ReplyError, match="out of range"):
+        reply_channels({**rep, "sensor_channels": [-2, None, None, None, None]}, 3, sc.M,
+                       sc.N, sc.L)
+
+
+def test_load_stage_over_http_and_zenoh(zenoh_service):
+    """A short paced stage through each transport: every step answered, the CPU reported.
+    (A CLI run: the workers are forked, and this process has zenoh sessions open.)"""
+    svc, endpoint = zenoh_service
+    for transport in ("http", "zenoh"):
+        p = _cli("load", "--transport", transport, "--url", svc.url, "--connect", endpoint,
+                 "--policy", POLICY, "--slots", "40", "--start", "5", "--max-plants", "5",
+                 "--workers", "2", "--service-pid", str(svc.proc.pid), "--json", timeout=120)
+        assert p.returncode == 0, p.stderr
+        st = json.loads(p.stdout)["stages"][0]
+        assert st["steps"] == 200 and st["errors"] == 0, st
+        # a loaded test machine may miss a slot now and then; the stage still finishes
+        assert st["miss_rate"] < 0.1 and st["p50_ms"] < 10.0, st
+        assert st["client_cpu_s"] > 0 and st["service_cpu_s"] > 0, st

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import queue
 import time
@@ -164,3 +165,32 @@ def test_pubsub_gap_and_unscheduled_packets(front):
     text = client.get("/metrics").text
     assert _metric(text, 'wncs_zenoh_dropped_total{plant="default",reason="unscheduled"}') == 1
     assert _metric(text, 'wncs_zenoh_dropped_total{plant="default",reason="late"}') == 1
+
+
+def test_callbacks_only_enqueue_and_wake_the_slot_task_once_per_batch():
+    """Messages that come while the slot task has not run yet share one wake-up; a full
+    queue refuses (and the slot task counts) the overflow."""
+    from service.config import ZenohSettings
+    from service.zenoh_front import ZenohFront
+
+    class Loop:
+        calls = 0
+
+        def call_soon_threadsafe(self, fn, *args):
+            Loop.calls += 1
+
+    front = ZenohFront(ZenohSettings(enabled=True, queue_size=3), services=None)
+    front._loop = Loop()
+    front._wake = asyncio.Event()
+    for m in range(4):
+        front._hand_over(("sample", f"wncs/p/sensor/{m}", b"{}", None, 0))
+    assert Loop.calls == 1
+    assert [item[1] for item in front._inbox] == [f"wncs/p/sensor/{m}" for m in range(3)]
+    assert front._overflow == ["p"]
+
+
+def test_command_payload_is_what_json_writes():
+    from service.zenoh_front import _cmd
+
+    for u in (-2.7, 0.1 + 0.2, 1e-300, 5e20, np.float64(3.25), 0.0, float("inf")):
+        assert _cmd(17, u) == json.dumps({"slot": 17, "u": float(u)}).encode()
