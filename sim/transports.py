@@ -8,6 +8,7 @@ failed step as a missed slot.
 
 from __future__ import annotations
 
+import collections
 import http.client
 import json
 import threading
@@ -222,49 +223,22 @@ class ZenohTransport:
 
     def _open(self, plant_id, N, M):
         z = self.session
-        # per slot: the schedule, the commands by actuator, and when the last of them came
-        st = {"cond": threading.Condition(), "schedule": {}, "cmd": {}, "done": {}, "pub": {}}
+        # the callbacks only note what came and when; it is read on the caller's thread
+        st = {"cond": threading.Condition(), "inbox": collections.deque(), "waiting": False,
+              "schedule": {}, "cmd": {}, "pub": {}}
         key = f"wncs/{plant_id}"
-        cond, schedules, cmds, done = st["cond"], st["schedule"], st["cmd"], st["done"]
-        loads, now = json.loads, time.perf_counter
+        cond, inbox, now = st["cond"], st["inbox"], time.perf_counter
 
-        def complete(slot):  # under cond: the schedule and every command it announced
-            sched = schedules.get(slot)
-            if sched is None or slot in done:
-                return
-            got = cmds.get(slot, ())
-            try:
-                if not all(c["actuator"] in got for c in sched.get("commands", ())):
-                    return
-            except (TypeError, KeyError, AttributeError):
-                pass  # a schedule that does not parse: the harness reports it
-            done[slot] = now()
-            cond.notify_all()
-
-        def on_schedule(sample):
-            try:
-                msg = loads(sample.payload.to_bytes())
-                slot = msg.get("slot")
-            except (ValueError, AttributeError):
-                return
-            with cond:
-                schedules[slot] = msg
-                complete(slot)
-
-        def on_cmd(n):
+        def on_sample(n):  # n: the actuator of a command, None for the schedule
             def cb(sample):
-                try:
-                    msg = loads(sample.payload.to_bytes())
-                    slot, u = msg.get("slot"), float(msg["u"])
-                except (ValueError, AttributeError, KeyError, TypeError):
-                    return
-                with cond:
-                    cmds.setdefault(slot, {})[n] = u
-                    complete(slot)
+                inbox.append((now(), n, sample.payload.to_bytes()))
+                if st["waiting"]:
+                    with cond:
+                        cond.notify_all()
             return cb
 
-        st["subs"] = [z.declare_subscriber(f"{key}/schedule", _direct(on_schedule))]
-        st["subs"] += [z.declare_subscriber(f"{key}/actuator/{n}/cmd", _direct(on_cmd(n)))
+        st["subs"] = [z.declare_subscriber(f"{key}/schedule", _direct(on_sample(None)))]
+        st["subs"] += [z.declare_subscriber(f"{key}/actuator/{n}/cmd", _direct(on_sample(n)))
                        for n in range(N)]
         st["pub"]["csi"] = z.declare_publisher(f"{key}/csi")
         st["pub"]["sensor"] = [z.declare_publisher(f"{key}/sensor/{m}") for m in range(M)]
@@ -306,37 +280,71 @@ class ZenohTransport:
                 ack[n].put(msg)
         pub["csi"].put(f'{{"slot": {s}, "csi": {csi}}}')
 
-    def _take(self, st, s: int):
-        """Slot s's schedule with the commands the actuators got (under cond); drop older."""
-        sched = st["schedule"].pop(s)
-        cmds = st["cmd"].pop(s, {})
-        t_done = st["done"].pop(s)
-        for d in (st["schedule"], st["cmd"], st["done"]):
-            for old in [k for k in d if not isinstance(k, int) or k < s]:
+    @staticmethod
+    def _sort(st) -> None:
+        """File what the callbacks noted by slot: schedules, and commands by actuator."""
+        inbox, schedules, cmds = st["inbox"], st["schedule"], st["cmd"]
+        while inbox:
+            t, n, payload = inbox.popleft()
+            try:
+                msg = json.loads(payload)
+                slot = msg.get("slot")
+                if n is None:
+                    schedules[slot] = (msg, t)
+                else:
+                    cmds.setdefault(slot, {})[n] = (float(msg["u"]), t)
+            except (ValueError, AttributeError, KeyError, TypeError):
+                continue  # not a message of ours: ignored
+
+    @staticmethod
+    def _take(st, s: int):
+        """Slot s's schedule with the commands the actuators got and the time the last of
+        them came, once the schedule and every command it announces are in; else None."""
+        got = st["schedule"].get(s)
+        if got is None:
+            return None
+        sched, t_done = got
+        cmds = st["cmd"].get(s, {})
+        try:
+            need = [c["actuator"] for c in sched.get("commands", ())]
+            if not all(n in cmds for n in need):
+                return None
+            t_done = max([t_done] + [cmds[n][1] for n in need])
+        except (TypeError, KeyError, AttributeError):
+            pass  # a schedule that does not parse: the harness reports it
+        for d in (st["schedule"], st["cmd"]):
+            for old in [k for k in d if not isinstance(k, int) or k <= s]:
                 del d[old]
         # actuators act on the commands they received on their own keys
         sched = dict(sched)
-        sched["commands"] = [{"actuator": n, "u": u} for n, u in sorted(cmds.items())]
+        sched["commands"] = [{"actuator": n, "u": u} for n, (u, _) in sorted(cmds.items())]
         return sched, t_done
 
     def collect(self, plant_id: str, s: int):
         """(reply, the time its last part came) of slot s if it is all in, else None."""
         st = self._plants[plant_id]
-        with st["cond"]:
-            return self._take(st, s) if s in st["done"] else None
+        self._sort(st)
+        return self._take(st, s)
 
     def receive(self, plant_id: str, s: int, wait: float):
         """The schedule of slot s with the commands the actuators got, within ``wait`` s."""
         st = self._plants[plant_id]
         end = time.perf_counter() + wait
         with st["cond"]:
-            while s not in st["done"]:
-                left = end - time.perf_counter()
-                if left <= 0:
-                    raise TransportError(f"slot {s}: no schedule and commands within "
-                                         f"{wait * 1e3:.1f} ms")
-                st["cond"].wait(left)
-            return self._take(st, s)[0]
+            st["waiting"] = True
+            try:
+                while True:
+                    self._sort(st)
+                    got = self._take(st, s)
+                    if got is not None:
+                        return got[0]
+                    left = end - time.perf_counter()
+                    if left <= 0:
+                        raise TransportError(f"slot {s}: no schedule and commands within "
+                                             f"{wait * 1e3:.1f} ms")
+                    st["cond"].wait(left)
+            finally:
+                st["waiting"] = False
 
     def close(self):
         for st in self._plants.values():
