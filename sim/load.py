@@ -221,7 +221,8 @@ def _http_worker(host, port, plant_ids, sc, policy, seed, slots, slot_ms, t0, to
     """Plants of one worker over HTTP, one keep-alive connection each, paced at the slot.
 
     The worker wakes once per group and slot: slot s of a group opens at
-    t0 + (s + phase)·T, which is also slot s−1's deadline. It then reads what the
+    t0 + (s + phase)·T (or a slot after slot s−1's requests went out, when this loop
+    was late), which is also slot s−1's deadline. It then reads what the
     connections hold — each reply timed by the kernel's receive timestamp, so the
     latency is the service's and the network's, not this loop's — plays slot s−1
     from the replies in time (a plant without one missed it: its devices stay
@@ -280,7 +281,10 @@ def _http_worker(host, port, plant_ids, sc, policy, seed, slots, slot_ms, t0, to
                 except ValueError:  # refused, not JSON, or a reply that does not fit
                     errors += 1
                     continue
-                if dt > slot_s or not rep.get("deadline_met", True):
+                if dt > slot_s:  # came after the deadline: missed, and nobody acts on it
+                    misses += 1
+                    continue
+                if not rep.get("deadline_met", True):
                     misses += 1
                 g.take(i, chans, u)
             if c.out and c.out[-1][0] == g.s:  # no reply by the deadline: missed
@@ -306,7 +310,9 @@ def _http_worker(host, port, plant_ids, sc, policy, seed, slots, slot_ms, t0, to
         for c, body in zip(g.conns, g.bodies(g.s), strict=True):
             if len(c.out) >= 2 or not c.send(g.s, body):  # hopelessly behind, or no link
                 errors += 1
-        due[j] += slot_s
+        # a slot closes a full slot after its requests went out, even when this loop woke
+        # late (a busy machine): the service is not charged for the generator's delay
+        due[j] = max(due[j] + slot_s, time.perf_counter() + slot_s)
     for g in groups:
         for c in g.conns:
             c.close()
@@ -369,7 +375,11 @@ def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0,
                 except ReplyError:
                     errors += 1
                     continue
-                lat.append((t_done - g.sent[i]) * 1e3)
+                dt = t_done - g.sent[i]
+                lat.append(dt * 1e3)
+                if dt > slot_s:  # came after the deadline: missed, and nobody acts on it
+                    misses += 1
+                    continue
                 if not rep.get("deadline_met", True):
                     misses += 1
                 g.take(i, chans, u)
@@ -382,7 +392,7 @@ def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0,
                                                         strict=True)):
             g.sent[i] = time.perf_counter()
             tr.send_text(pid, g.s, csi, meas, acks)
-        due[j] += slot_s
+        due[j] = max(due[j] + slot_s, time.perf_counter() + slot_s)  # as over HTTP
     tr.close()
     return lat, misses, errors
 
