@@ -51,6 +51,7 @@ def _cpu_s(pid: int | None = None) -> float:
 
 
 PER_PHASE = 4  # plants of a worker that share a slot phase (and one batched radio)
+LATE_WAKE = 0.1  # of a slot: a generator this late re-times the group's slots
 
 
 class _Slotted:
@@ -221,8 +222,8 @@ def _http_worker(host, port, plant_ids, sc, policy, seed, slots, slot_ms, t0, to
     """Plants of one worker over HTTP, one keep-alive connection each, paced at the slot.
 
     The worker wakes once per group and slot: slot s of a group opens at
-    t0 + (s + phase)·T (or a slot after slot s−1's requests went out, when this loop
-    was late), which is also slot s−1's deadline. It then reads what the
+    t0 + (s + phase)·T (re-timed when this loop wakes late, see :func:`_next_open`),
+    which is also slot s−1's deadline. It then reads what the
     connections hold — each reply timed by the kernel's receive timestamp, so the
     latency is the service's and the network's, not this loop's — plays slot s−1
     from the replies in time (a plant without one missed it: its devices stay
@@ -310,13 +311,19 @@ def _http_worker(host, port, plant_ids, sc, policy, seed, slots, slot_ms, t0, to
         for c, body in zip(g.conns, g.bodies(g.s), strict=True):
             if len(c.out) >= 2 or not c.send(g.s, body):  # hopelessly behind, or no link
                 errors += 1
-        # a slot closes a full slot after its requests went out, even when this loop woke
-        # late (a busy machine): the service is not charged for the generator's delay
-        due[j] = max(due[j] + slot_s, time.perf_counter() + slot_s)
+        due[j] = _next_open(due[j], slot_s)
     for g in groups:
         for c in g.conns:
             c.close()
     return lat, misses, errors
+
+
+def _next_open(due: float, slot_s: float) -> float:
+    """When a group's next slot opens (and the one just sent closes): a slot after this
+    one opened, or, when this loop woke late (a busy machine), a slot after the requests
+    went out, so that the service is not charged for the generator's delay."""
+    now = time.perf_counter()
+    return now + slot_s if now - due > LATE_WAKE * slot_s else due + slot_s
 
 
 def _phase_groups(plant_ids, phases, sc, seed):
@@ -392,7 +399,7 @@ def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0,
                                                         strict=True)):
             g.sent[i] = time.perf_counter()
             tr.send_text(pid, g.s, csi, meas, acks)
-        due[j] = max(due[j] + slot_s, time.perf_counter() + slot_s)  # as over HTTP
+        due[j] = _next_open(due[j], slot_s)
     tr.close()
     return lat, misses, errors
 
