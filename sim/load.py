@@ -1,8 +1,8 @@
 """Load test: ramp the number of plants against one service until deadlines go.
 
 Each plant has its own id, devices, random streams and connection. Plants are
-spread over worker processes; in a worker, up to ``PER_PHASE`` plants share a
-slot phase and one batched radio (each plant still draws from its own episode's
+spread over worker processes; in a worker, a few plants share a slot phase
+and one batched radio (each plant still draws from its own episode's
 streams, so its trajectory is the one ``sim run`` gives that episode), and the
 groups' phases are spread evenly over the period, as independent plants'
 clocks are. Over HTTP each plant has a raw keep-alive HTTP/1.1 connection; over
@@ -50,7 +50,13 @@ def _cpu_s(pid: int | None = None) -> float:
         return float("nan")
 
 
-PER_PHASE = 4  # plants of a worker that share a slot phase (and one batched radio)
+# A worker's plants share slot phases (and a batched radio per phase): up to PER_PHASE
+# plants a phase, over HTTP in as many as PHASES phases. More phases spread the requests
+# more evenly over the slot; fewer cost the generator fewer wake-ups and radio calls.
+# Over zenoh, groups are always PER_PHASE strong: spread thinner, they cost the
+# generator and the service more (zenoh batches less) for no better tail.
+PER_PHASE = 4
+PHASES = 4
 LATE_WAKE = 0.1  # of a slot: a generator this late re-times the group's slots
 
 
@@ -447,10 +453,12 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
     groups = [[] for _ in range(workers)]
     for i in range(n_plants):
         groups[i % workers].append((offset + i, f"load{offset + i}"))
-    # PER_PHASE plants of a worker share a phase; the phases of all workers' groups are
-    # spread evenly over the period, interleaved across workers
-    per_worker = -(-len(groups[0]) // PER_PHASE)
-    phases = [[((k // PER_PHASE) * workers + w) / (per_worker * workers) for k in range(len(g))]
+    # over HTTP, the fewest plants a phase that keep a worker within PHASES phases (at
+    # most PER_PHASE a phase beyond that); the phases of all workers' groups are spread
+    # evenly over the period, interleaved across workers
+    per_phase = PER_PHASE if connect else min(PER_PHASE, -(-len(groups[0]) // PHASES))
+    per_worker = -(-len(groups[0]) // per_phase)
+    phases = [[((k // per_phase) * workers + w) / (per_worker * workers) for k in range(len(g))]
               for w, g in enumerate(groups)]
     _prepare(scenario_path, connect)
     # forked workers start with the imports done; this process must not have a zenoh
