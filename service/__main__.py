@@ -5,12 +5,19 @@ Flags override the ``WNCS_*`` environment variables (see :mod:`service.config`).
 
 from __future__ import annotations
 
-import argparse
-import logging
-import sys
-from pathlib import Path
+import os
 
-from .config import Settings, get_settings
+# One BLAS thread unless the operator says otherwise, set before numpy and scipy load
+# their OpenBLAS: the slot path's matrices are small, and idle BLAS threads spinning
+# after each call took about a quarter of the service's CPU under load.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import logging  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from .config import Settings, get_settings  # noqa: E402
 
 
 def parse_args(argv=None) -> dict:

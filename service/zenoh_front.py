@@ -12,8 +12,10 @@ event loop drains the queue, so controllers are only touched from the loop
 (as by the HTTP routes). A callback wakes the slot task only when the queue was
 empty, and the task takes everything queued at once: a slot's packets and CSI,
 which the simulator publishes back to back, cost one wake-up of the loop, not one
-each. Late, duplicate, malformed and unscheduled messages are dropped and
-counted, never fatal.
+each. The slots that the CSI messages of one drain close are stepped together
+(:func:`service.controller.step_batch`: one actor run for the plants of a model).
+Late, duplicate, malformed and unscheduled messages are dropped and counted,
+never fatal.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import zenoh
 from pydantic import AllowInfNan, BaseModel, ConfigDict, Strict, StrictInt, ValidationError
 
 from .config import ZenohSettings
+from .controller import step_batch
 from .errors import BadInputError, PlantNotFoundError, SlotConflictError
 from .schemas import Measurement, StepRequest
 
@@ -181,14 +184,36 @@ class ZenohFront:
                 self._armed = False
             for plant in overflow:
                 self._drop(plant, "overflow")
-            for kind, key, payload, query, t_recv in items:
-                try:
-                    if kind == "query":
-                        self._handle_query(key, payload, query, t_recv)
-                    else:
-                        self._handle_sample(key, payload, t_recv)
-                except Exception:  # one bad message must not stop the front
-                    log.exception("zenoh message on %s failed", key)
+            self._drain(items)
+
+    def _drain(self, items) -> None:
+        """Handle what the callbacks handed over, in order."""
+        # the slots that CSI messages close wait here and are stepped together
+        # (controller.step_batch: one actor run for the plants of a model); anything
+        # else for one of those plants, and every query, first steps them, so each
+        # plant still sees its messages in the order they came
+        closing: list = []
+        waiting: set[str] = set()
+        for kind, key, payload, query, t_recv in items:
+            try:
+                plant = key.split("/", 2)[1] if key.count("/") >= 2 else ""
+                if closing and (kind == "query" or plant in waiting):
+                    batch, closing, waiting = closing, [], set()
+                    self._step_closing(batch)
+                if kind == "query":
+                    self._handle_query(key, payload, query, t_recv)
+                    continue
+                job = self._handle_sample(key, payload, t_recv)
+                if job is not None:
+                    closing.append(job)
+                    waiting.add(job[0])
+            except Exception:  # one bad message must not stop the front
+                log.exception("zenoh message on %s failed", key)
+        if closing:
+            try:
+                self._step_closing(closing)
+            except Exception:  # as above: the front goes on
+                log.exception("zenoh slot close of %d plants failed", len(closing))
 
     def _drop(self, plant, reason, n=1):
         label = plant if plant in self.svc.plants else "?"
@@ -219,7 +244,7 @@ class ZenohFront:
         if pend is None or pend.slot != ctl.slot:
             pend = self._pending[plant] = _Pending(ctl.slot)
         if what == "csi":
-            return self._close_slot(plant, ctl, pend, msg, t_recv)
+            return self._closing(plant, ctl, pend, msg, t_recv)
         # a packet of slot msg.slot: only the open slot (the last answered) accepts it
         if ctl.slot is None or msg.slot < ctl.slot:
             return self._drop(plant, "late")
@@ -239,10 +264,13 @@ class ZenohFront:
                 return self._drop(plant, "duplicate")
             pend.acks.add(idx)
 
-    def _close_slot(self, plant, ctl, pend, msg: CsiMsg, t_recv: int):
+    def _closing(self, plant, ctl, pend, msg: CsiMsg, t_recv: int):
+        """The step that the CSI of slot s asks for, ``(plant, controller, request, t_recv)``,
+        or None when the message is dropped."""
         s = msg.slot
         if ctl.slot is not None and s <= ctl.slot:
-            return self._drop(plant, "duplicate" if s == ctl.slot else "late")
+            self._drop(plant, "duplicate" if s == ctl.slot else "late")
+            return None
         if ctl.slot is not None and s == ctl.slot + 1:
             meas = [Measurement.model_construct(sensor=m, value=v)
                     for m, v in sorted(pend.meas.items())]
@@ -254,11 +282,24 @@ class ZenohFront:
                 self._drop(plant, "late", lost)
             meas, acks = [], []
         req = StepRequest.model_construct(slot=s, csi=msg.csi, measurements=meas, acks=acks)
-        try:
-            body, stepped = ctl.step(req, None, t_recv)
-        except (BadInputError, SlotConflictError) as e:
-            log.warning("plant %s slot %d over zenoh refused: %s", plant, s, e)
-            return self._drop(plant, "malformed")
+        return plant, ctl, req, t_recv
+
+    def _step_closing(self, closing: list) -> None:
+        """Step the slots of :meth:`_closing` together; publish each plant's schedule and
+        commands."""
+        self.svc.metrics.batch_size.observe(len(closing))
+        results = step_batch([(ctl, req, None, t_recv) for _, ctl, req, t_recv in closing])
+        for (plant, ctl, req, _), res in zip(closing, results, strict=True):
+            if isinstance(res, (BadInputError, SlotConflictError)):
+                log.warning("plant %s slot %d over zenoh refused: %s", plant, req.slot, res)
+                self._drop(plant, "malformed")
+                continue
+            if isinstance(res, Exception):
+                log.error("zenoh step of plant %s failed", plant, exc_info=res)
+                continue
+            self._published(plant, ctl, req.slot, *res)
+
+    def _published(self, plant, ctl, s, body, stepped):
         self._pending[plant] = _Pending(ctl.slot)
         if self.svc.store is not None and stepped:
             self.svc.store.stepped(ctl)

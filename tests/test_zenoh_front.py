@@ -194,3 +194,76 @@ def test_command_payload_is_what_json_writes():
 
     for u in (-2.7, 0.1 + 0.2, 1e-300, 5e20, np.float64(3.25), 0.0, float("inf")):
         assert _cmd(17, u) == json.dumps({"slot": 17, "u": float(u)}).encode()
+
+
+def test_drain_steps_the_closed_slots_together_and_keeps_each_plants_order():
+    """One drain with the CSI of four gca plants: one batch, the replies of one-by-one steps;
+    a packet that comes after its plant's CSI in the same drain is late, as it would be
+    one message at a time."""
+    from service.app import build_services
+    from service.config import Settings
+    from service.schemas import PlantConfig, StepRequest
+    from service.zenoh_front import ZenohFront
+
+    def services():
+        svc = build_services(Settings())
+        for i in range(4):
+            svc.plants.put(f"g{i}", PlantConfig(scenario="L5-N5-M5", policy="gca"))
+        return svc
+
+    svc, ref = services(), services()
+    fr = ZenohFront(svc.settings.zenoh, svc)
+    published = []
+    fr._publish = lambda key, payload: published.append((key, payload))
+    rng = np.random.default_rng(5)
+    t = time.perf_counter_ns()
+
+    def comparable(body):
+        rep = json.loads(body)
+        rep.pop("timing_us")
+        rep.pop("deadline_met")
+        return rep
+
+    last = {}
+    for s in range(3):
+        items, bodies = [], {}
+        for i in range(4):
+            p = f"g{i}"
+            meas, acks = outcome(last[p]) if p in last else ([], [])
+            for m in meas:
+                items.append(("sample", f"wncs/{p}/sensor/{m['sensor']}",
+                              json.dumps({"slot": s - 1, "value": m["value"]}).encode(), None, t))
+            for n in acks:
+                items.append(("sample", f"wncs/{p}/ack/{n}",
+                              json.dumps({"slot": s - 1}).encode(), None, t))
+            csi = csi_rows(rng, D, L)
+            items.append(("sample", f"wncs/{p}/csi", json.dumps({"slot": s, "csi": csi})
+                          .encode(), None, t))
+            bodies[p] = {"slot": s, "csi": csi, "measurements": meas, "acks": acks}
+        late = None
+        if s == 2:  # g0's sensor packet of slot 1 again, after g0's CSI of slot 2: late
+            late = ("sample", "wncs/g0/sensor/0", json.dumps({"slot": 1, "value": 0.5})
+                    .encode(), None, t)
+            items.insert(items.index(next(x for x in items if x[1] == "wncs/g0/csi")) + 1,
+                         late)
+        published.clear()
+        before = svc.metrics.batch_size.collect()[0].samples
+        fr._drain(items)
+        after = svc.metrics.batch_size.collect()[0].samples
+        n_batches = ({x.name: x.value for x in after}["wncs_step_batch_size_count"]
+                     - {x.name: x.value for x in before}["wncs_step_batch_size_count"])
+        assert n_batches == (2 if late else 1)  # the late packet splits the drain once
+        schedules = {k.split("/")[1]: v for k, v in published if k.endswith("/schedule")}
+        assert sorted(schedules) == [f"g{i}" for i in range(4)]
+        for p, body in bodies.items():
+            raw = json.dumps(body).encode()
+            want, _ = ref.plants.get(p).step(StepRequest.model_validate_json(raw), raw)
+            got = comparable(schedules[p])
+            assert got["sensor_channels"] == comparable(want)["sensor_channels"]
+            assert got["actuator_channels"] == comparable(want)["actuator_channels"]
+            last[p] = got
+        if late:
+            dropped = {(x.labels["plant"], x.labels["reason"]): x.value
+                       for x in svc.metrics.zenoh_dropped.collect()[0].samples
+                       if x.name.endswith("_total")}
+            assert dropped.get(("g0", "late")) == 1
