@@ -6,6 +6,7 @@ Nothing heavy happens at import time; :func:`create_app` only wires routes.
 
 from __future__ import annotations
 
+import gc
 import logging
 from contextlib import asynccontextmanager
 
@@ -96,6 +97,11 @@ async def lifespan(app: FastAPI):
 
         svc.zenoh = ZenohFront(settings.zenoh, svc)
         await svc.zenoh.start()
+    # What start-up made lives as long as the process: keep it out of the cyclic garbage
+    # collector's full collections, which otherwise walk it all (about 26 ms over the
+    # ~95,000 objects here, more than a slot) at moments nobody chooses.
+    gc.collect()
+    gc.freeze()
     svc.ready = True
     app.state.svc = svc
     log.info("serving %d plant(s); default: %s with %s", len(svc.plants.plants),
@@ -103,6 +109,7 @@ async def lifespan(app: FastAPI):
     try:
         yield
     finally:
+        gc.unfreeze()  # collectable again once the process (or a test's app) is done
         svc.ready = False
         if svc.zenoh is not None:
             await svc.zenoh.stop()

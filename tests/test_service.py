@@ -465,3 +465,13 @@ def test_split_equals_wncs_split():
     for _ in range(20):
         Dm = assign(rng.random((D, L)) * (rng.random((D, L)) > 0.4))
         assert _split(Dm, M) == split(Dm, M)
+
+
+def test_startup_objects_are_out_of_full_collections():
+    """After start-up the long-lived objects are frozen: a full collection does not walk
+    them (it took longer than a slot)."""
+    import gc
+
+    app = make_app()
+    with TestClient(app):
+        assert gc.get_freeze_count() > 10_000

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+
 from fastapi import APIRouter, Query, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
@@ -51,4 +53,8 @@ async def readyz(svc: ServicesDep):
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response)
 async def metrics(svc: ServicesDep) -> Response:
-    return Response(generate_latest(svc.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+    # rendered off the event loop: with many plants it takes tens of milliseconds (about
+    # 100 ms at 200 plants here), which would hold every plant's step for that long; in a
+    # thread the interpreter hands the loop back every switch interval
+    text = await asyncio.to_thread(generate_latest, svc.metrics.registry)
+    return Response(text, media_type=CONTENT_TYPE_LATEST)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 from typing import Annotated
 
 from fastapi import APIRouter, Path
@@ -21,6 +22,9 @@ async def put_plant(plant_id: PlantId, config: PlantConfig, svc: ServicesDep,
     ctl = svc.plants.put(plant_id, config)
     if svc.store is not None:
         svc.store.save(ctl)
+    # the plant lives until replaced: like start-up's objects (app.lifespan), keep what
+    # is alive now out of the full collections that would walk it at every one of them
+    gc.freeze()
     return PlantSummary(**ctl.summary())
 
 
