@@ -240,7 +240,8 @@ def cmd_load(args) -> int:
     res = ramp(args.url, path, args.policy, args.seed, args.slots, args.slot_ms, args.start,
                args.step, args.max_plants, args.workers, args.service_pid, args.token,
                args.budget_s, log=(lambda *_: None) if args.json else print,
-               connect=args.connect if args.transport == "zenoh" else None)
+               connect=args.connect if args.transport == "zenoh" else None,
+               rerun_stalled=args.rerun_stalled)
     res.update({"transport": args.transport, "slot_ms": args.slot_ms, "policy": args.policy,
                 "scenario": args.scenario})
     if args.out:
@@ -344,6 +345,9 @@ def main(argv=None) -> int:
     ld.add_argument("--workers", type=int, default=2, help="load-generator processes")
     ld.add_argument("--service-pid", type=int, default=None, help="to report the service CPU")
     ld.add_argument("--budget-s", type=float, default=300.0, help="stop ramping after this")
+    ld.add_argument("--rerun-stalled", action=argparse.BooleanOptionalAction, default=True,
+                    help="run a stage once more when it failed while the machine stalled "
+                    "every process for a slot or longer (default: on)")
     ld.add_argument("--json", action="store_true")
     ld.add_argument("--out", default=None, help="write the stages as .md and .json here")
     ld.set_defaults(fn=cmd_load)

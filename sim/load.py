@@ -446,6 +446,23 @@ def _worker(args):
     return lat, misses, errors, _cpu_s() - c0
 
 
+STALL_MS = 5.0  # a probe's 1 ms sleep that overran by more than this counts as a stall
+
+
+def _stall_probe(stop, out) -> None:
+    """Sleep 1 ms at a time until ``stop`` is set; report how often the machine woke this
+    process more than STALL_MS late, and the worst (what no service can answer through)."""
+    n, worst = 0, 0.0
+    while not stop.is_set():
+        t = time.perf_counter()
+        time.sleep(0.001)
+        late = (time.perf_counter() - t - 0.001) * 1e3
+        if late > STALL_MS:
+            n += 1
+            worst = max(worst, late)
+    out.put((n, worst))
+
+
 def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, workers,
           service_pid=None, token=None, offset=0, connect=None):
     """Run one load stage of ``n_plants`` plants for ``slots`` slots; returns its figures."""
@@ -467,10 +484,21 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
     svc0 = _cpu_s(service_pid) if service_pid else float("nan")
     w0 = time.perf_counter()
     ctx = mp.get_context("fork")
-    with ctx.Pool(workers) as pool:
-        res = pool.map(_worker, [(host, port, g, scenario_path, policy, seed, slots, slot_ms,
-                                  t0, token, connect, ph) for g, ph in zip(groups, phases,
-                                                                           strict=True)])
+    stop, found = ctx.Event(), ctx.Queue()
+    probe = ctx.Process(target=_stall_probe, args=(stop, found), daemon=True)
+    probe.start()
+    try:
+        with ctx.Pool(workers) as pool:
+            res = pool.map(_worker, [(host, port, g, scenario_path, policy, seed, slots,
+                                      slot_ms, t0, token, connect, ph)
+                                     for g, ph in zip(groups, phases, strict=True)])
+    finally:
+        stop.set()
+    try:
+        stalls, worst = found.get(timeout=5.0)
+    except Exception:  # the probe died: say so rather than guess
+        stalls, worst = None, None
+    probe.join(timeout=1.0)
     wall = time.perf_counter() - w0
     lat = np.concatenate([np.asarray(r[0]) for r in res]) if res else np.array([])
     steps = n_plants * slots
@@ -485,34 +513,49 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
         "client_cpu_s": float(sum(r[3] for r in res)),
         "service_cpu_s": _cpu_s(service_pid) - svc0 if service_pid else None,
         "wall_s": wall,
+        "stalls": stalls, "worst_stall_ms": worst,
     }
 
 
 def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_ms: float,
          start: int, step: int, max_plants: int, workers: int, service_pid=None, token=None,
-         budget_s: float = 300.0, log=print, connect: str | None = None):
-    """Stages of growing size until a stage fails; the capacity is the last one that held."""
+         budget_s: float = 300.0, log=print, connect: str | None = None,
+         rerun_stalled: bool = True):
+    """Stages of growing size until a stage fails; the capacity is the last one that held.
+
+    With ``rerun_stalled`` a stage that failed while the stall probe saw the machine hold
+    processes for a slot or longer runs once more at the same size (both are reported).
+    """
     from urllib.parse import urlparse
 
     u = urlparse(url)
     host, port = u.hostname or "127.0.0.1", u.port or 80
     stages, capacity, n, offset = [], 0, start, 0
     t_end = time.perf_counter() + budget_s
+    rerun = False
     while n <= max_plants and time.perf_counter() < t_end:
         st = stage(host, port, n, scenario_path, policy, seed, slots, slot_ms, workers,
                    service_pid, token, offset, connect)
         offset += n
         ok = st["miss_rate"] <= MISS_LIMIT and (st["p99_ms"] or 1e9) <= slot_ms
         st["held"] = ok
+        # a stage that failed while the machine held every process for a slot or more
+        # measured the machine: it runs once more (both are reported)
+        st["rerun"] = bool(not ok and not rerun and rerun_stalled
+                           and (st.get("worst_stall_ms") or 0.0) >= slot_ms)
         stages.append(st)
         log(f"{n:>4} plants: misses {100 * st['miss_rate']:.2f} %, p50 {st['p50_ms']:.2f} ms, "
             f"p99 {st['p99_ms']:.2f} ms, {st['steps_per_s']:.0f} steps/s, client CPU "
             f"{st['client_cpu_s']:.1f} s, service CPU "
-            f"{st['service_cpu_s'] if st['service_cpu_s'] is not None else float('nan'):.1f} s "
-            f"{'held' if ok else 'FAILED'}")
+            f"{st['service_cpu_s'] if st['service_cpu_s'] is not None else float('nan'):.1f} s, "
+            f"stalls > {STALL_MS:.0f} ms {st['stalls']} (worst {st['worst_stall_ms'] or 0:.1f}) "
+            f"{'held' if ok else 'FAILED'}{' (machine stall: once more)' if st['rerun'] else ''}")
+        if st["rerun"]:
+            rerun = True
+            continue
         if not ok:
             break
-        capacity = n
+        capacity, rerun = n, False
         n += step
     return {"capacity": capacity, "stages": stages}
 
@@ -532,12 +575,20 @@ def write_report(res: dict, path: str, command: str) -> None:
              f"`{res['policy']}`, scenario {res['scenario']}, {res['slot_ms']} ms slots.", "",
              f"**Capacity: {res['capacity']} plants** (misses ≤ {100 * MISS_LIMIT:.1f} % and "
              "p99 ≤ the slot).", "",
+             f"Stalls: how often a probe process sleeping 1 ms at a time woke more than "
+             f"{STALL_MS:.0f} ms late during the stage, and the worst (ms): the machine holding "
+             "every process, which shows in the misses of any service. A stage that failed "
+             "with a stall of a slot or longer is run once more at the same size.", "",
              "| plants | steps | misses % | p50 ms | p99 ms | steps/s | client CPU s | "
-             "service CPU s | wall s | held |", "|" + "---:|" * 9 + "---|"]
+             "service CPU s | wall s | stalls (worst ms) | held |", "|" + "---:|" * 10 + "---|"]
     for s in res["stages"]:
         svc = "—" if s["service_cpu_s"] is None else f"{s['service_cpu_s']:.1f}"
+        stall = ("—" if s.get("stalls") is None
+                 else f"{s['stalls']} ({s['worst_stall_ms']:.1f})" if s["stalls"] else "0")
+        held = "yes" if s["held"] else "no, run again (stall ≥ a slot)" if s.get("rerun") \
+            else "no"
         lines.append(f"| {s['plants']} | {s['steps']} | {100 * s['miss_rate']:.2f} | "
                      f"{s['p50_ms']:.2f} | {s['p99_ms']:.2f} | {s['steps_per_s']:.0f} | "
-                     f"{s['client_cpu_s']:.1f} | {svc} | {s['wall_s']:.1f} | "
-                     f"{'yes' if s['held'] else 'no'} |")
+                     f"{s['client_cpu_s']:.1f} | {svc} | {s['wall_s']:.1f} | {stall} | "
+                     f"{held} |")
     p.write_text("\n".join(lines) + "\n")

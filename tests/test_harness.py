@@ -374,3 +374,39 @@ def test_load_stage_over_http_and_zenoh(zenoh_service):
         # a loaded test machine may miss a slot now and then; the stage still finishes
         assert st["miss_rate"] < 0.1 and st["p50_ms"] < 10.0, st
         assert st["client_cpu_s"] > 0 and st["service_cpu_s"] > 0, st
+
+
+def test_ramp_runs_a_stalled_stage_once_more(monkeypatch):
+    """A stage that failed while the machine stalled for a slot runs again once; a failure
+    without such a stall, or a second one, ends the ramp."""
+    from sim import load as ld
+
+    script = {  # plants → what each attempt at that size gives (miss rate, worst stall ms)
+        4: [(0.0, 0.0)], 6: [(0.01, 12.0), (0.0, 0.0)], 8: [(0.01, 15.0), (0.01, 15.0)],
+    }
+    calls = []
+
+    def fake_stage(host, port, n, *a, **k):
+        calls.append(n)
+        miss, stall = script[n].pop(0)
+        return {"plants": n, "slots": 10, "steps": 10 * n, "miss_rate": miss, "errors": 0,
+                "p50_ms": 1.0, "p99_ms": 2.0, "steps_per_s": 1.0, "client_cpu_s": 0.0,
+                "service_cpu_s": None, "wall_s": 1.0, "stalls": int(stall > 0),
+                "worst_stall_ms": stall}
+
+    monkeypatch.setattr(ld, "stage", fake_stage)
+    res = ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
+                  log=lambda *_: None)
+    assert calls == [4, 6, 6, 8, 8]
+    assert res["capacity"] == 6
+    assert [s["rerun"] for s in res["stages"]] == [False, True, False, True, False]
+    calls.clear()
+    script.update({4: [(0.01, 3.0)]})
+    assert ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
+                   log=lambda *_: None)["capacity"] == 0
+    assert calls == [4]
+    calls.clear()
+    script.update({4: [(0.01, 30.0)]})
+    assert ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
+                   log=lambda *_: None, rerun_stalled=False)["capacity"] == 0
+    assert calls == [4]
