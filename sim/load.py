@@ -524,7 +524,8 @@ def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_
     """Stages of growing size until a stage fails; the capacity is the last one that held.
 
     With ``rerun_stalled`` a stage that failed while the stall probe saw the machine hold
-    processes for a slot or longer runs once more at the same size (both are reported).
+    processes for at least the slot less the stage's p99 (enough to push a reply at the
+    p99 past the deadline) runs once more at the same size (both are reported).
     """
     from urllib.parse import urlparse
 
@@ -539,10 +540,12 @@ def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_
         offset += n
         ok = st["miss_rate"] <= MISS_LIMIT and (st["p99_ms"] or 1e9) <= slot_ms
         st["held"] = ok
-        # a stage that failed while the machine held every process for a slot or more
-        # measured the machine: it runs once more (both are reported)
+        # a stage that failed while the machine held every process long enough to push a
+        # reply at the stage's p99 past the deadline measured the machine: it runs once
+        # more (both are reported)
         st["rerun"] = bool(not ok and not rerun and rerun_stalled
-                           and (st.get("worst_stall_ms") or 0.0) >= slot_ms)
+                           and (st.get("worst_stall_ms") or 0.0)
+                           >= slot_ms - min(st["p99_ms"] or 0.0, slot_ms))
         stages.append(st)
         log(f"{n:>4} plants: misses {100 * st['miss_rate']:.2f} %, p50 {st['p50_ms']:.2f} ms, "
             f"p99 {st['p99_ms']:.2f} ms, {st['steps_per_s']:.0f} steps/s, client CPU "
@@ -578,14 +581,15 @@ def write_report(res: dict, path: str, command: str) -> None:
              f"Stalls: how often a probe process sleeping 1 ms at a time woke more than "
              f"{STALL_MS:.0f} ms late during the stage, and the worst (ms): the machine holding "
              "every process, which shows in the misses of any service. A stage that failed "
-             "with a stall of a slot or longer is run once more at the same size.", "",
+             "with a stall of at least the slot less its p99 is run once more at the same "
+             "size.", "",
              "| plants | steps | misses % | p50 ms | p99 ms | steps/s | client CPU s | "
              "service CPU s | wall s | stalls (worst ms) | held |", "|" + "---:|" * 10 + "---|"]
     for s in res["stages"]:
         svc = "—" if s["service_cpu_s"] is None else f"{s['service_cpu_s']:.1f}"
         stall = ("—" if s.get("stalls") is None
                  else f"{s['stalls']} ({s['worst_stall_ms']:.1f})" if s["stalls"] else "0")
-        held = "yes" if s["held"] else "no, run again (stall ≥ a slot)" if s.get("rerun") \
+        held = "yes" if s["held"] else "no, run again (stall)" if s.get("rerun") \
             else "no"
         lines.append(f"| {s['plants']} | {s['steps']} | {100 * s['miss_rate']:.2f} | "
                      f"{s['p50_ms']:.2f} | {s['p99_ms']:.2f} | {s['steps_per_s']:.0f} | "

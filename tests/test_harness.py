@@ -377,8 +377,8 @@ def test_load_stage_over_http_and_zenoh(zenoh_service):
 
 
 def test_ramp_runs_a_stalled_stage_once_more(monkeypatch):
-    """A stage that failed while the machine stalled for a slot runs again once; a failure
-    without such a stall, or a second one, ends the ramp."""
+    """A stage that failed while the machine stalled for the slot less the p99 (8 ms here)
+    runs again once; a failure without such a stall, or a second one, ends the ramp."""
     from sim import load as ld
 
     script = {  # plants → what each attempt at that size gives (miss rate, worst stall ms)
