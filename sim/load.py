@@ -297,31 +297,38 @@ def _http_worker(host, port, plant_ids, sc, policy, seed, slots, slot_ms, t0, to
             if c.out and c.out[-1][0] == g.s:  # no reply by the deadline: missed
                 misses += 1
 
-    due = [t0 + g.phase * slot_s for g in groups]
-    inf = float("inf")
-    while True:
-        j = min(range(len(groups)), key=due.__getitem__)
-        if due[j] == inf:
-            break
-        wait = due[j] - time.perf_counter()
-        if wait > 0:
-            time.sleep(wait)
-        g = groups[j]
+    for g in _paced(groups, t0, slot_s, slots):
         if g.s >= 0:
             gather(g)
             g.close_slot()
         g.s += 1
         if g.s >= slots:
-            due[j] = inf
             continue
         for c, body in zip(g.conns, g.bodies(g.s), strict=True):
             if len(c.out) >= 2 or not c.send(g.s, body):  # hopelessly behind, or no link
                 errors += 1
-        due[j] = _next_open(due[j], slot_s)
     for g in groups:
         for c in g.conns:
             c.close()
     return lat, misses, errors
+
+
+def _paced(groups, t0: float, slot_s: float, slots: int):
+    """Each group when its next slot opens, in time order, sleeping until then. The
+    caller closes slot ``g.s`` (when ≥ 0), advances ``g.s`` and, below ``slots``, sends
+    that slot; the group's next opening is then set by :func:`_next_open`."""
+    due = [t0 + g.phase * slot_s for g in groups]
+    inf = float("inf")
+    while True:
+        j = min(range(len(groups)), key=due.__getitem__)
+        if due[j] == inf:
+            return
+        wait = due[j] - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        g = groups[j]
+        yield g
+        due[j] = inf if g.s >= slots else _next_open(due[j], slot_s)
 
 
 def _next_open(due: float, slot_s: float) -> float:
@@ -366,16 +373,7 @@ def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0,
     lat, misses, errors = [], 0, 0
     for g in groups:
         g.sent = [0.0] * g.n
-    due = [t0 + g.phase * slot_s for g in groups]
-    inf = float("inf")
-    while True:
-        j = min(range(len(groups)), key=due.__getitem__)
-        if due[j] == inf:
-            break
-        wait = due[j] - time.perf_counter()
-        if wait > 0:
-            time.sleep(wait)
-        g = groups[j]
+    for g in _paced(groups, t0, slot_s, slots):
         if g.s >= 0:  # close slot s with what has come by now
             for i, pid in enumerate(g.ids):
                 got = tr.collect(pid, g.s)
@@ -399,13 +397,11 @@ def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0,
             g.close_slot()
         g.s += 1
         if g.s >= slots:
-            due[j] = inf
             continue
         for i, (pid, csi, meas, acks) in enumerate(zip(g.ids, g.csi_texts(), g.meas, g.acks,
                                                         strict=True)):
             g.sent[i] = time.perf_counter()
             tr.send_text(pid, g.s, csi, meas, acks)
-        due[j] = _next_open(due[j], slot_s)
     tr.close()
     return lat, misses, errors
 
