@@ -121,7 +121,8 @@ def handle_steps(svc: Services, requests) -> list[tuple[int, bytes, list]]:
         results = step_batch(batch) if batch else []
     for i, (ctl, *_), result in zip(where, batch, results, strict=True):
         out[i] = _outcome(svc, requests[i][0], ctl, result)
-    svc.metrics.batch_size.observe(len(batch))
+    if batch:
+        svc.metrics.batch_size.observe(len(batch))
     return out
 
 
