@@ -288,12 +288,10 @@ def _http_worker(host, port, plant_ids, sc, policy, seed, slots, slot_ms, t0, to
                 except ValueError:  # refused, not JSON, or a reply that does not fit
                     errors += 1
                     continue
-                if dt > slot_s:  # came after the deadline: missed, and nobody acts on it
-                    misses += 1
-                    continue
-                if not rep.get("deadline_met", True):
-                    misses += 1
-                g.take(i, chans, u)
+                missed, used = _judged(dt, slot_s, rep)
+                misses += missed
+                if used:
+                    g.take(i, chans, u)
             if c.out and c.out[-1][0] == g.s:  # no reply by the deadline: missed
                 misses += 1
 
@@ -311,6 +309,15 @@ def _http_worker(host, port, plant_ids, sc, policy, seed, slots, slot_ms, t0, to
         for c in g.conns:
             c.close()
     return lat, misses, errors
+
+
+def _judged(dt: float, slot_s: float, rep: dict) -> tuple[int, bool]:
+    """(misses, applied) of a reply ``dt`` seconds after its request: after the deadline it
+    is missed and nobody acts on it; in time but over the service's own budget
+    (``deadline_met`` false) it is missed and applied."""
+    if dt > slot_s:
+        return 1, False
+    return (0 if rep.get("deadline_met", True) else 1), True
 
 
 def _paced(groups, t0: float, slot_s: float, slots: int):
@@ -388,12 +395,10 @@ def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0,
                     continue
                 dt = t_done - g.sent[i]
                 lat.append(dt * 1e3)
-                if dt > slot_s:  # came after the deadline: missed, and nobody acts on it
-                    misses += 1
-                    continue
-                if not rep.get("deadline_met", True):
-                    misses += 1
-                g.take(i, chans, u)
+                missed, used = _judged(dt, slot_s, rep)
+                misses += missed
+                if used:
+                    g.take(i, chans, u)
             g.close_slot()
         g.s += 1
         if g.s >= slots:
