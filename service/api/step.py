@@ -234,7 +234,11 @@ class StepFastPath:
         for k, v in scope["headers"]:
             if k == b"authorization":
                 auth = v
-        status, body, headers = await svc.batcher.step(plant_id, raw, auth, t_recv)
+        try:
+            status, body, headers = await svc.batcher.step(plant_id, raw, auth, t_recv)
+        except Exception:  # the same answer as FastAPI's handler: no internals
+            log.exception("internal error on POST %s", path)
+            status, body, headers = _error(500, "internal error")
         await send({"type": "http.response.start", "status": status,
                     "headers": [*headers, (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
