@@ -148,15 +148,22 @@ def outcome(reply: dict, rng, y=None) -> tuple[list, list]:
 # --------------------------------------------------------------------------- (a) in-process
 
 
+def gca_plants(name: str, model_dir: Path, n: int) -> list:
+    """``n`` gca plants of scenario ``name`` in a registry of their own (one shared actor)."""
+    plants = Plants(scenarios_dir=ROOT / "scenarios", models_dir=model_dir,
+                    model_default="gca-{scenario}.onnx", loss_rates_file="none.json",
+                    models=ModelStore(1), metrics=Metrics())
+    ctls = [plants.put(f"b{i}", PlantConfig(scenario=name, policy="gca")) for i in range(n)]
+    if not all(isinstance(c.policy, GCAPolicy) for c in ctls):
+        raise RuntimeError(f"the actor for {name} did not load from {model_dir}")
+    return ctls
+
+
 def in_process(name: str, n: int, model_dir: Path, synthetic: bool = True) -> dict:
     sc = load(ROOT / "scenarios" / f"{name}.json")
     if synthetic:
         gca_shaped_actor(model_dir / f"gca-{name}.onnx", sc)
-    plants = Plants(scenarios_dir=ROOT / "scenarios", models_dir=model_dir,
-                    model_default="gca-{scenario}.onnx", loss_rates_file="none.json",
-                    models=ModelStore(1), metrics=Metrics())
-    ctl = plants.put("bench", PlantConfig(scenario=name, policy="gca"))
-    assert isinstance(ctl.policy, GCAPolicy), "actor did not load"
+    ctl = gca_plants(name, model_dir, 1)[0]
     actor = ctl.policy.actor
     filt = estimator.LoopFilter(sc.A, sc.B, sc.C, sc.V, sc.W)
     rng = np.random.default_rng(0)
@@ -220,13 +227,7 @@ def in_process_batch(name: str, rounds: int, model_dir: Path, synthetic: bool,
         gca_shaped_actor(model_dir / f"gca-{name}.onnx", sc)
     regs = []
     for _ in range(2):
-        plants = Plants(scenarios_dir=ROOT / "scenarios", models_dir=model_dir,
-                        model_default="gca-{scenario}.onnx", loss_rates_file="none.json",
-                        models=ModelStore(1), metrics=Metrics())
-        ctls = [plants.put(f"b{i}", PlantConfig(scenario=name, policy="gca"))
-                for i in range(plants_n)]
-        assert all(isinstance(c.policy, GCAPolicy) for c in ctls), "actor did not load"
-        regs.append(ctls)
+        regs.append(gca_plants(name, model_dir, plants_n))
     rng = np.random.default_rng(4)
     reps = [[None] * plants_n for _ in range(2)]
     batch_us, alone_us = [], []
@@ -433,7 +434,7 @@ def zenoh_queryable(port: int, zport: int, n: int, sc) -> dict:
                 break
             time.sleep(0.05)
         rng = np.random.default_rng(3)
-        lat = []
+        lat, inside = [], []
         rep = None
         for s in range(n + 200):
             body = next_body(s, rep, rng, sc)
@@ -446,7 +447,10 @@ def zenoh_queryable(port: int, zport: int, n: int, sc) -> dict:
             rep = json.loads(replies[0].ok.payload.to_bytes())
             if s >= 200:
                 lat.append((t1 - t0) / 1e3)
-        return {"n": n, "p50": pct(lat, 50), "p99": pct(lat, 99), "max": max(lat)}
+                inside.append(rep["timing_us"]["total"])  # callback to reply, in the service
+        return {"n": n, "p50": pct(lat, 50), "p99": pct(lat, 99), "max": max(lat),
+                "service_p50": pct(inside, 50),
+                "outside_p50": pct(np.subtract(lat, inside), 50)}
     finally:
         session.close()
 
@@ -540,8 +544,15 @@ def report(res: dict) -> str:
             "",
             "## (d) zenoh queryable `wncs/{plant}/step` round trip (µs, L5-N5-M5)",
             "",
-            "| n | p50 | p99 | max |", "|---|---|---|---|",
-            f"| {z['n']} | {z['p50']:.0f} | {z['p99']:.0f} | {z['max']:.0f} |",
+            "\"In the service\" is the reply's `timing_us.total` (from the zenoh callback to "
+            "the reply written); \"outside\" the round trip less it (zenoh's threads, the "
+            "hand-over to the event loop, the network both ways).",
+            "",
+            "| n | p50 | p99 | max | in the service p50 | outside p50 |",
+            "|---|---|---|---|---|---|",
+            f"| {z['n']} | {z['p50']:.0f} | {z['p99']:.0f} | {z['max']:.0f} | "
+            f"{z.get('service_p50', float('nan')):.0f} | "
+            f"{z.get('outside_p50', float('nan')):.0f} |",
         ]
     lines += ["", "Targets (issue 4, 2-core machine): in-process p50 ≤ 1.5× floor, p99 ≤ 250 µs "
               "(5×5×5) / 700 µs (20×20×20); HTTP p50 ≤ 1 ms, p99 ≤ 2 ms; ≥ 2,500 steps/s "

@@ -189,14 +189,9 @@ class OnnxActor:
                 if self.has_aoi:
                     b["aoi"][...] = obs.aoi
                 self.session.run_with_iobinding(self._io)
-                a_com, a_ctrl = self._out["a_com"], self._out["a_ctrl"]
-                # the bound buffers fix the shapes; a sum in float64 is finite exactly when
-                # every float32 entry is
-                if not math.isfinite(float(a_com.sum(dtype=np.float64))
-                                     + float(a_ctrl.sum(dtype=np.float64))):
-                    raise ModelUnavailableError("failing", "model output is not finite")
-                # float64 copies leave the lock: the buffers are the next slot's
-                return a_com.astype(np.float64), a_ctrl.astype(np.float64)
+                # the bound buffers fix the shapes; float64 copies leave the lock: the
+                # buffers are the next slot's
+                return _finite(self._out["a_com"], self._out["a_ctrl"])
         feeds = {
             "x_hat": obs.x_hat.astype(np.float32),
             "P": obs.P.astype(np.float32),
@@ -213,9 +208,15 @@ class OnnxActor:
         if a_com.shape != (B, sc.D, sc.L) or a_ctrl.shape != (B, sc.N):
             raise ModelUnavailableError("failing", f"model outputs have shapes {a_com.shape}, "
                                    f"{a_ctrl.shape}")
-        if not (np.isfinite(a_com).all() and np.isfinite(a_ctrl).all()):
-            raise ModelUnavailableError("failing", "model output is not finite")
-        return a_com.astype(np.float64), a_ctrl.astype(np.float64)
+        return _finite(a_com, a_ctrl)
+
+
+def _finite(a_com, a_ctrl):
+    """float64 copies of the outputs; raises when an entry is not finite (a sum in float64
+    is finite exactly when every float32 entry is)."""
+    if not math.isfinite(float(a_com.sum(dtype=np.float64)) + float(a_ctrl.sum(dtype=np.float64))):
+        raise ModelUnavailableError("failing", "model output is not finite")
+    return a_com.astype(np.float64), a_ctrl.astype(np.float64)
 
 
 def _probe(sc: Scenario) -> Observation:

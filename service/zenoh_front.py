@@ -300,12 +300,12 @@ class ZenohFront:
             self._published(plant, ctl, req.slot, *res)
 
     def _published(self, plant, ctl, s, body, stepped):
-        self._pending[plant] = _Pending(ctl.slot)
+        pend = self._pending[plant] = _Pending(ctl.slot)
         if self.svc.store is not None and stepped:
             self.svc.store.stepped(ctl)
         self._publish(f"wncs/{plant}/schedule", body)
         sc = ctl.sc
-        sent = ctl.D_prev.any(axis=1).tolist()
+        sent = pend.sent(ctl.D_prev)  # also what the slot's packets are checked against
         for n in range(sc.N):
             if sent[sc.M + n]:
                 self._publish(f"wncs/{plant}/actuator/{n}/cmd", _cmd(s, ctl.u_prev_tx[n]))

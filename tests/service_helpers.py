@@ -96,3 +96,11 @@ def tiny_actor(path: Path, scenario, *, knowledge="success", scenario_hash=None,
 
 def dumps(obj) -> bytes:
     return json.dumps(obj).encode()
+
+
+def comparable(body: bytes) -> dict:
+    """A step reply without what depends on the clock (``timing_us``, ``deadline_met``)."""
+    rep = json.loads(body)
+    rep.pop("timing_us")
+    rep.pop("deadline_met")
+    return rep

@@ -333,7 +333,7 @@ def test_internal_error_has_no_stack_trace(monkeypatch):
 
     app = make_app(policy="aoi_greedy+lqr")
     with TestClient(app, raise_server_exceptions=False) as c:
-        monkeypatch.setattr(PlantController, "step", boom)
+        monkeypatch.setattr(PlantController, "begin", boom)  # every step path starts here
         r = step(c, {"slot": 0, "csi": csi_rows(np.random.default_rng(11), D, L)})
         assert r.status_code == 500
         assert r.json() == {"detail": "internal error"}

@@ -9,7 +9,7 @@ import threading
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from service_helpers import ROOT, csi_rows, make_app, outcome
+from service_helpers import ROOT, comparable, csi_rows, make_app, outcome
 
 from service.controller import Plants, step_batch
 from service.errors import BadInputError, SlotConflictError
@@ -30,14 +30,6 @@ def registry():
     for i, pol in enumerate(POLICIES):
         plants.put(f"p{i}", PlantConfig(scenario=SCEN, policy=pol, seed=i))
     return plants
-
-
-def comparable(body: bytes) -> dict:
-    """A reply without what depends on the clock."""
-    rep = json.loads(body)
-    rep.pop("timing_us")
-    rep.pop("deadline_met")
-    return rep
 
 
 def test_batch_equals_one_by_one():

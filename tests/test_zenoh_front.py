@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import zenoh
 from fastapi.testclient import TestClient
-from service_helpers import csi_rows, free_port, make_app, outcome
+from service_helpers import comparable, csi_rows, free_port, make_app, outcome
 
 from sim.transports import zenoh_config
 
@@ -217,12 +217,6 @@ def test_drain_steps_the_closed_slots_together_and_keeps_each_plants_order():
     fr._publish = lambda key, payload: published.append((key, payload))
     rng = np.random.default_rng(5)
     t = time.perf_counter_ns()
-
-    def comparable(body):
-        rep = json.loads(body)
-        rep.pop("timing_us")
-        rep.pop("deadline_met")
-        return rep
 
     last = {}
     for s in range(3):

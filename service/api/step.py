@@ -111,14 +111,7 @@ def handle_steps(svc: Services, requests) -> list[tuple[int, bytes, list]]:
             continue
         batch.append((ctl, req, raw, t_recv))
         where.append(i)
-    if len(batch) == 1:  # the usual case off peak: no batch to build
-        ctl, req, raw, t_recv = batch[0]
-        try:
-            results = [ctl.step(req, raw, t_recv)]
-        except Exception as e:
-            results = [e]
-    else:
-        results = step_batch(batch) if batch else []
+    results = step_batch(batch)
     for i, (ctl, *_), result in zip(where, batch, results, strict=True):
         out[i] = _outcome(svc, requests[i][0], ctl, result)
     if batch:
@@ -139,8 +132,8 @@ class StepBatcher:
     the loop, after the other connections that were readable at the same moment have
     read their requests. Off peak that is one request (one loop hop more than calling
     :func:`handle_step`); under load the batch grows with the queue, and the actor
-    runs once for all its plants instead of once each — its cost hardly grows with
-    the batch (≈ 11 µs a plant at 16 plants against ≈ 80–125 µs alone, 5×5×5).
+    runs once for all its plants instead of once each, and its cost hardly grows with
+    the batch (``benchmarks/step_latency.py``, (a′) and (c)).
     """
 
     def __init__(self, svc: Services):
