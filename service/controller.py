@@ -340,7 +340,7 @@ class PlantController:
     def finish(self, op: Opened, dec: Decision) -> bytes:
         """Commit slot ``op.slot`` with its decision; returns the reply."""
         sc = self.sc
-        m_steps, h_est, h_pol, h_match, h_total, m_dead, m_fb, m_missed = self._m
+        times, m_dead, m_fb, m_missed = self._m
         obs = op.obs
         self.x_hat, self.P, self.u_prev, self.aoi, self.t = (
             obs.x_hat, obs.P, obs.u_prev, obs.aoi, op.t_new)
@@ -362,11 +362,7 @@ class PlantController:
             met, missed,
         )
         self.last_body, self.last_request, self.last_reply = op.raw, op.req, body
-        m_steps.inc()
-        h_est.observe(est_ns * 1e-9)
-        h_pol.observe(dec.policy_ns * 1e-9)
-        h_match.observe(dec.matching_ns * 1e-9)
-        h_total.observe(total_ns * 1e-9)
+        times.record(est_ns, dec.policy_ns, dec.matching_ns, total_ns)
         if not met:
             m_dead.inc()
         if dec.by_fallback:

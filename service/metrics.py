@@ -2,16 +2,83 @@
 
 from __future__ import annotations
 
+from bisect import bisect_left
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics
+from prometheus_client.core import CounterMetricFamily, HistogramMetricFamily
 
 _US = (25e-6, 50e-6, 100e-6, 200e-6, 400e-6, 800e-6, 1.6e-3, 3.2e-3, 6.4e-3, 12.8e-3, 0.05)
+_NS = tuple(round(b * 1e9) for b in _US)  # the same bounds in integer nanoseconds
+STAGES = ("estimator", "policy", "matching", "total")
+
+
+class PlantTimes:
+    """One plant's step count and stage-time histograms, kept as plain integers.
+
+    ``record`` is on the slot path: four bucket searches and additions, where four
+    ``Histogram.observe`` calls (a lock and a search each) cost several times more.
+    """
+
+    __slots__ = ("steps", "buckets", "sums")
+
+    def __init__(self):
+        self.steps = 0
+        # per stage: counts of values ≤ each bound of _NS (not cumulative), then of > all
+        self.buckets = [[0] * (len(_NS) + 1) for _ in STAGES]
+        self.sums = [0] * len(STAGES)  # ns
+
+    def record(self, est_ns: int, pol_ns: int, match_ns: int, total_ns: int) -> None:
+        self.steps += 1
+        b, s = self.buckets, self.sums
+        b[0][bisect_left(_NS, est_ns)] += 1
+        s[0] += est_ns
+        b[1][bisect_left(_NS, pol_ns)] += 1
+        s[1] += pol_ns
+        b[2][bisect_left(_NS, match_ns)] += 1
+        s[2] += match_ns
+        b[3][bisect_left(_NS, total_ns)] += 1
+        s[3] += total_ns
+
+
+class StageTimes:
+    """Collector of ``wncs_steps_total`` and ``wncs_stage_seconds`` from every plant's
+    :class:`PlantTimes`. It reads while the event loop writes: each histogram's count is
+    the sum of its buckets as copied, so it stays consistent; its sum may be one step
+    behind or ahead."""
+
+    def __init__(self):
+        self.plants: dict[str, PlantTimes] = {}
+
+    def plant(self, plant_id: str) -> PlantTimes:
+        t = self.plants.get(plant_id)
+        if t is None:
+            t = self.plants[plant_id] = PlantTimes()
+        return t
+
+    def collect(self):
+        steps = CounterMetricFamily("wncs_steps", "Slots stepped", labels=["plant"])
+        hist = HistogramMetricFamily("wncs_stage_seconds", "Time per step stage",
+                                     labels=["plant", "stage"])
+        bounds = [repr(b) for b in _US] + ["+Inf"]
+        for plant_id, t in list(self.plants.items()):
+            steps.add_metric([plant_id], t.steps)
+            for k, stage in enumerate(STAGES):
+                counts = list(t.buckets[k])
+                cum, acc = [], 0
+                for bound, c in zip(bounds, counts, strict=True):
+                    acc += c
+                    cum.append((bound, acc))
+                hist.add_metric([plant_id, stage], cum, t.sums[k] * 1e-9)
+        yield steps
+        yield hist
 
 
 class Metrics:
     def __init__(self):
         disable_created_metrics()
         self.registry = r = CollectorRegistry()
-        self.steps = Counter("wncs_steps_total", "Slots stepped", ["plant"], registry=r)
+        self.times = StageTimes()  # wncs_steps_total and wncs_stage_seconds
+        r.register(self.times)
         self.replays = Counter(
             "wncs_replays_total", "Same slot, same body: replayed replies", ["plant"], registry=r
         )
@@ -26,10 +93,6 @@ class Metrics:
         )
         self.deadline_misses = Counter(
             "wncs_deadline_misses_total", "Replies later than the slot budget", ["plant"],
-            registry=r,
-        )
-        self.stage = Histogram(
-            "wncs_stage_seconds", "Time per step stage", ["plant", "stage"], buckets=_US,
             registry=r,
         )
         self.fallback_steps = Counter(
@@ -62,11 +125,7 @@ class Metrics:
         c = self._per_plant.get(plant_id)
         if c is None:
             c = (
-                self.steps.labels(plant_id),
-                self.stage.labels(plant_id, "estimator"),
-                self.stage.labels(plant_id, "policy"),
-                self.stage.labels(plant_id, "matching"),
-                self.stage.labels(plant_id, "total"),
+                self.times.plant(plant_id),
                 self.deadline_misses.labels(plant_id),
                 self.fallback_steps.labels(plant_id),
                 self.missed.labels(plant_id),

@@ -241,7 +241,7 @@ def cmd_load(args) -> int:
                args.step, args.max_plants, args.workers, args.service_pid, args.token,
                args.budget_s, log=(lambda *_: None) if args.json else print,
                connect=args.connect if args.transport == "zenoh" else None,
-               rerun_stalled=args.rerun_stalled)
+               rerun_stalled=args.rerun_stalled, min_steps=args.min_steps)
     res.update({"transport": args.transport, "slot_ms": args.slot_ms, "policy": args.policy,
                 "scenario": args.scenario})
     if args.out:
@@ -253,7 +253,8 @@ def cmd_load(args) -> int:
         print(json.dumps(res))
     else:
         print(f"capacity: {res['capacity']} plants at {args.slot_ms} ms slots over "
-              f"{args.transport}")
+              f"{args.transport}" + (" (the time budget ended the ramp: a lower bound)"
+                                     if res["ended"] == "budget" else ""))
     return 0
 
 
@@ -263,9 +264,14 @@ def argv_of_load(args) -> list[str]:
     if args.transport == "zenoh":
         out.append(f"--connect {args.connect}")
     out += [f"--scenario {args.scenario}", f"--policy {args.policy}", f"--slots {args.slots}",
+            f"--min-steps {args.min_steps}", f"--budget-s {args.budget_s:g}",
             f"--slot-ms {args.slot_ms}", f"--start {args.start}", f"--step {args.step}",
-            f"--max-plants {args.max_plants}", f"--workers {args.workers}",
-            "--service-pid PID", f"--out {args.out}"]
+            f"--max-plants {args.max_plants}", f"--workers {args.workers}"]
+    if not args.rerun_stalled:
+        out.append("--no-rerun-stalled")
+    if args.service_pid is not None:
+        out.append("--service-pid PID")
+    out.append(f"--out {args.out}")
     return out
 
 
@@ -337,7 +343,10 @@ def main(argv=None) -> int:
     ld.add_argument("--scenario", default="L5-N5-M5")
     ld.add_argument("--policy", default="gca")
     ld.add_argument("--seed", type=int, default=0)
-    ld.add_argument("--slots", type=int, default=300, help="slots per stage")
+    ld.add_argument("--slots", type=int, default=300, help="slots per stage, at least")
+    ld.add_argument("--min-steps", type=int, default=10_000,
+                    help="plant-slots per stage, at least: a stage of n plants runs "
+                    "max(--slots, min-steps / n) slots, so that 0.1 %% is ten late replies")
     ld.add_argument("--slot-ms", type=float, default=10.0)
     ld.add_argument("--start", type=int, default=5)
     ld.add_argument("--step", type=int, default=5)

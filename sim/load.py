@@ -14,7 +14,10 @@ receive timestamp (the latency is the service's and the network's, not the
 generator's). A step counts as a deadline miss when its reply comes later than
 the slot budget or says ``deadline_met: false``. The capacity is the largest
 plant count whose misses stay at or below 0.1 % and whose p99 latency stays
-within the slot. Loopback only; every stage is bounded in slots and time.
+within the slot. A stage runs at least ``min_steps`` plant-slots (10,000 by
+default: 0.1 % is then ten late replies; over 300 slots of two plants it would be
+one, and one stall of the machine fails any stage that short). Loopback only;
+every stage is bounded in slots and time.
 """
 
 from __future__ import annotations
@@ -521,8 +524,13 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
 def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_ms: float,
          start: int, step: int, max_plants: int, workers: int, service_pid=None, token=None,
          budget_s: float = 300.0, log=print, connect: str | None = None,
-         rerun_stalled: bool = True):
+         rerun_stalled: bool = True, min_steps: int = 0):
     """Stages of growing size until a stage fails; the capacity is the last one that held.
+
+    A stage of ``n`` plants runs ``max(slots, ⌈min_steps / n⌉)`` slots. The result says
+    why the ramp ``ended``: ``failed`` (a stage did not hold), ``max_plants`` or
+    ``budget`` (``budget_s`` ran out before the next stage; the capacity is then a
+    lower bound).
 
     With ``rerun_stalled`` a stage that failed while the stall probe saw the machine hold
     processes for at least the slot less the stage's p99 (enough to push a reply at the
@@ -534,9 +542,13 @@ def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_
     host, port = u.hostname or "127.0.0.1", u.port or 80
     stages, capacity, n, offset = [], 0, start, 0
     t_end = time.perf_counter() + budget_s
-    rerun = False
-    while n <= max_plants and time.perf_counter() < t_end:
-        st = stage(host, port, n, scenario_path, policy, seed, slots, slot_ms, workers,
+    rerun, ended = False, "max_plants"
+    while n <= max_plants:
+        if time.perf_counter() >= t_end:
+            ended = "budget"
+            break
+        n_slots = max(slots, -(-min_steps // n))
+        st = stage(host, port, n, scenario_path, policy, seed, n_slots, slot_ms, workers,
                    service_pid, token, offset, connect)
         offset += n
         ok = st["miss_rate"] <= MISS_LIMIT and (st["p99_ms"] or 1e9) <= slot_ms
@@ -548,9 +560,9 @@ def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_
                            and (st.get("worst_stall_ms") or 0.0)
                            >= slot_ms - min(st["p99_ms"] or 0.0, slot_ms))
         stages.append(st)
-        log(f"{n:>4} plants: misses {100 * st['miss_rate']:.2f} %, p50 {st['p50_ms']:.2f} ms, "
-            f"p99 {st['p99_ms']:.2f} ms, {st['steps_per_s']:.0f} steps/s, client CPU "
-            f"{st['client_cpu_s']:.1f} s, service CPU "
+        log(f"{n:>4} plants, {n_slots} slots: misses {100 * st['miss_rate']:.2f} %, "
+            f"p50 {st['p50_ms']:.2f} ms, p99 {st['p99_ms']:.2f} ms, "
+            f"{st['steps_per_s']:.0f} steps/s, client CPU {st['client_cpu_s']:.1f} s, service CPU "
             f"{st['service_cpu_s'] if st['service_cpu_s'] is not None else float('nan'):.1f} s, "
             f"stalls > {STALL_MS:.0f} ms {st['stalls']} (worst {st['worst_stall_ms'] or 0:.1f}) "
             f"{'held' if ok else 'FAILED'}{' (machine stall: once more)' if st['rerun'] else ''}")
@@ -558,10 +570,16 @@ def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_
             rerun = True
             continue
         if not ok:
+            ended = "failed"
             break
         capacity, rerun = n, False
         n += step
-    return {"capacity": capacity, "stages": stages}
+    return {"capacity": capacity, "stages": stages, "ended": ended,
+            "min_steps": min_steps}
+
+
+_ENDED = {"failed": ".", "max_plants": ": every stage up to --max-plants held.",
+          "budget": ": the time budget ended the ramp first, so this is a lower bound."}
 
 
 def write_report(res: dict, path: str, command: str) -> None:
@@ -578,22 +596,24 @@ def write_report(res: dict, path: str, command: str) -> None:
              f"service and load generator on the same machine, loopback. Policy "
              f"`{res['policy']}`, scenario {res['scenario']}, {res['slot_ms']} ms slots.", "",
              f"**Capacity: {res['capacity']} plants** (misses ≤ {100 * MISS_LIMIT:.1f} % and "
-             "p99 ≤ the slot).", "",
+             f"p99 ≤ the slot){_ENDED[res.get('ended', 'failed')]}", "",
+             f"Every stage ran at least {res.get('min_steps', 0):,} plant-slots.", "",
              f"Stalls: how often a probe process sleeping 1 ms at a time woke more than "
              f"{STALL_MS:.0f} ms late during the stage, and the worst (ms): the machine holding "
              "every process, which shows in the misses of any service. A stage that failed "
              "with a stall of at least the slot less its p99 is run once more at the same "
              "size.", "",
-             "| plants | steps | misses % | p50 ms | p99 ms | steps/s | client CPU s | "
-             "service CPU s | wall s | stalls (worst ms) | held |", "|" + "---:|" * 10 + "---|"]
+             "| plants | slots | steps | misses % | p50 ms | p99 ms | steps/s | client CPU s | "
+             "service CPU s | wall s | stalls (worst ms) | held |", "|" + "---:|" * 11 + "---|"]
     for s in res["stages"]:
         svc = "—" if s["service_cpu_s"] is None else f"{s['service_cpu_s']:.1f}"
         stall = ("—" if s.get("stalls") is None
                  else f"{s['stalls']} ({s['worst_stall_ms']:.1f})" if s["stalls"] else "0")
         held = "yes" if s["held"] else "no, run again (stall)" if s.get("rerun") \
             else "no"
-        lines.append(f"| {s['plants']} | {s['steps']} | {100 * s['miss_rate']:.2f} | "
-                     f"{s['p50_ms']:.2f} | {s['p99_ms']:.2f} | {s['steps_per_s']:.0f} | "
+        lines.append(f"| {s['plants']} | {s['slots']} | {s['steps']} | "
+                     f"{100 * s['miss_rate']:.2f} | {s['p50_ms']:.2f} | {s['p99_ms']:.2f} | "
+                     f"{s['steps_per_s']:.0f} | "
                      f"{s['client_cpu_s']:.1f} | {svc} | {s['wall_s']:.1f} | {stall} | "
                      f"{held} |")
     p.write_text("\n".join(lines) + "\n")

@@ -366,8 +366,8 @@ def test_load_stage_over_http_and_zenoh(zenoh_service):
     svc, endpoint = zenoh_service
     for transport in ("http", "zenoh"):
         p = _cli("load", "--transport", transport, "--url", svc.url, "--connect", endpoint,
-                 "--policy", POLICY, "--slots", "40", "--start", "5", "--max-plants", "5",
-                 "--workers", "2", "--service-pid", str(svc.proc.pid), "--json", timeout=120)
+                 "--policy", POLICY, "--slots", "40", "--min-steps", "0", "--start", "5",
+                 "--max-plants", "5", "--workers", "2", "--service-pid", str(svc.proc.pid), "--json", timeout=120)
         assert p.returncode == 0, p.stderr
         st = json.loads(p.stdout)["stages"][0]
         assert st["steps"] == 200 and st["errors"] == 0, st
@@ -410,3 +410,34 @@ def test_ramp_runs_a_stalled_stage_once_more(monkeypatch):
     assert ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
                    log=lambda *_: None, rerun_stalled=False)["capacity"] == 0
     assert calls == [4]
+
+
+def test_ramp_stages_run_at_least_min_steps_and_say_why_they_ended(monkeypatch):
+    """A stage of n plants runs max(slots, ⌈min_steps / n⌉) slots; the ramp reports whether
+    a failed stage, --max-plants or the time budget ended it."""
+    from sim import load as ld
+
+    seen = []
+
+    def fake_stage(host, port, n, scenario, policy, seed, slots, *a, **k):
+        seen.append((n, slots))
+        miss = 0.01 if n >= 8 else 0.0
+        return {"plants": n, "slots": slots, "steps": slots * n, "miss_rate": miss,
+                "errors": 0, "p50_ms": 1.0, "p99_ms": 2.0, "steps_per_s": 1.0,
+                "client_cpu_s": 0.0, "service_cpu_s": None, "wall_s": 1.0, "stalls": 0,
+                "worst_stall_ms": 0.0}
+
+    monkeypatch.setattr(ld, "stage", fake_stage)
+    res = ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 300, 10.0, 3, 2, 20, 1,
+                  log=lambda *_: None, min_steps=10_000)
+    assert seen == [(3, 3334), (5, 2000), (7, 1429), (9, 1112)]
+    assert res["capacity"] == 7 and res["ended"] == "failed" and res["min_steps"] == 10_000
+    seen.clear()
+    res = ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 300, 10.0, 2, 2, 6, 1,
+                  log=lambda *_: None, min_steps=100)
+    assert seen == [(2, 300), (4, 300), (6, 300)]
+    assert res["capacity"] == 6 and res["ended"] == "max_plants"
+    seen.clear()
+    res = ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 300, 10.0, 2, 2, 6, 1,
+                  log=lambda *_: None, budget_s=0.0)
+    assert seen == [] and res["capacity"] == 0 and res["ended"] == "budget"
