@@ -41,6 +41,7 @@ from service.controller import Plants, step_batch  # noqa: E402
 from service.metrics import Metrics  # noqa: E402
 from service.runtime import GCAPolicy, ModelStore  # noqa: E402
 from service.schemas import PlantConfig, StepRequest  # noqa: E402
+from sim.load import cpu_seconds  # noqa: E402
 from sim.transports import zenoh_config  # noqa: E402
 from wncs import estimator  # noqa: E402
 from wncs.mappings import success_weights  # noqa: E402
@@ -410,9 +411,9 @@ def batch_counts(port: int) -> tuple[float, float]:
 def concurrent_on(proc, port: int, sc, seconds: float) -> dict:
     """(c) against a running service, with its CPU share and mean batch size."""
     b0 = batch_counts(port)
-    cpu0, t0 = proc_cpu(proc.pid), time.perf_counter()
+    cpu0, t0 = cpu_seconds(proc.pid), time.perf_counter()
     res = http_concurrent(port, sc, seconds=seconds)
-    cpu = proc_cpu(proc.pid) - cpu0
+    cpu = cpu_seconds(proc.pid) - cpu0
     res["server_cpu_share"] = cpu / (time.perf_counter() - t0)
     res["server_us_per_step"] = cpu / res["steps"] * 1e6
     b1 = batch_counts(port)
@@ -623,12 +624,6 @@ def main(argv=None) -> int:
         a.json.write_text(json.dumps(res, indent=1))
     print(f"wrote {a.out}")
     return 0
-
-
-def proc_cpu(pid: int) -> float:
-    """User + system CPU seconds of a process (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _has(mod: str) -> bool:

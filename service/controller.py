@@ -535,12 +535,14 @@ def step_batch(items) -> list:
         except Exception:  # decide one by one: a failing plant falls back, the rest go on
             alone.extend(members)
             continue
-        p_ns = time.perf_counter_ns() - t0
+        t1 = time.perf_counter_ns()
         kappa = knowledge(actor.knowledge, actor.sc, obs.csi)  # κ(G) of all at once
+        # each plant's matching time carries its share of the batch's κ(G)
+        p_ns, k_ns = t1 - t0, (time.perf_counter_ns() - t1) // len(members)
         for k, (i, ctl, op) in enumerate(members):
             try:
                 D, u, m_ns = ctl.policy.match(a_com[k], a_ctrl[k], op.obs.csi[0], kappa[k])
-                decided.append((i, ctl, op, Decision(D, u, p_ns, m_ns, False)))
+                decided.append((i, ctl, op, Decision(D, u, p_ns, m_ns + k_ns, False)))
             except Exception as e:
                 ctl.abandon(op)
                 results[i] = e

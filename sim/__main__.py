@@ -356,7 +356,8 @@ def main(argv=None) -> int:
     ld.add_argument("--budget-s", type=float, default=300.0, help="stop ramping after this")
     ld.add_argument("--rerun-stalled", action=argparse.BooleanOptionalAction, default=True,
                     help="run a stage once more when it failed while the machine stalled "
-                    "every process for at least the slot less the stage's p99 (default: on)")
+                    "every process for at least the slot less the stage's p99, or the "
+                    "hypervisor took CPU time (steal) (default: on)")
     ld.add_argument("--json", action="store_true")
     ld.add_argument("--out", default=None, help="write the stages as .md and .json here")
     ld.set_defaults(fn=cmd_load)

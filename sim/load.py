@@ -40,7 +40,7 @@ _TIMESPEC = struct.Struct("qq")
 _ANC = socket.CMSG_SPACE(_TIMESPEC.size)
 
 
-def _cpu_s(pid: int | None = None) -> float:
+def cpu_seconds(pid: int | None = None) -> float:
     """User + system CPU seconds of a process (this one when pid is None)."""
     if pid is None:
         r = resource.getrusage(resource.RUSAGE_SELF)
@@ -437,7 +437,7 @@ def _worker(args):
 
     sc = _SCENARIOS.get(scenario_path) or load(scenario_path)
     gc.freeze()  # what the parent built stays out of the collector's way
-    c0 = _cpu_s()
+    c0 = cpu_seconds()
     if connect:
         lat, misses, errors = _zenoh_worker(connect, f"http://{host}:{port}", plant_ids, sc,
                                             policy, seed, slots, slot_ms, t0, phases)
@@ -447,7 +447,7 @@ def _worker(args):
                                                slot_ms, t0, token, phases)
         except (OSError, RuntimeError):  # the plants could not be created: all missed
             lat, misses, errors = [], 0, slots * len(plant_ids)
-    return lat, misses, errors, _cpu_s() - c0
+    return lat, misses, errors, cpu_seconds() - c0
 
 
 STALL_MS = 5.0  # a probe's 1 ms sleep that overran by more than this counts as a stall
@@ -455,7 +455,9 @@ STALL_MS = 5.0  # a probe's 1 ms sleep that overran by more than this counts as 
 
 def _stall_probe(stop, out) -> None:
     """Sleep 1 ms at a time until ``stop`` is set; report how often the machine woke this
-    process more than STALL_MS late, and the worst (what no service can answer through)."""
+    process more than STALL_MS late, and the worst (what no service can answer through).
+    The probe may run on any CPU: a stall of one CPU while another is free goes unseen
+    here (the steal column of :func:`stage` counts the hypervisor's share)."""
     n, worst = 0, 0.0
     while not stop.is_set():
         t = time.perf_counter()
@@ -465,6 +467,16 @@ def _stall_probe(stop, out) -> None:
             n += 1
             worst = max(worst, late)
     out.put((n, worst))
+
+
+def _steal_ms() -> float | None:
+    """CPU time the hypervisor gave to others, summed over CPUs (/proc/stat), ms."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) * 1e3 / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, workers,
@@ -485,12 +497,13 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
     # forked workers start with the imports done; this process must not have a zenoh
     # session open (zenoh's runtime does not survive a fork)
     t0 = time.perf_counter() + 0.5 + 0.02 * n_plants  # time for every plant to be created
-    svc0 = _cpu_s(service_pid) if service_pid else float("nan")
+    svc0 = cpu_seconds(service_pid) if service_pid else float("nan")
     w0 = time.perf_counter()
     ctx = mp.get_context("fork")
     stop, found = ctx.Event(), ctx.Queue()
     probe = ctx.Process(target=_stall_probe, args=(stop, found), daemon=True)
     probe.start()
+    steal0 = _steal_ms()
     try:
         with ctx.Pool(workers) as pool:
             res = pool.map(_worker, [(host, port, g, scenario_path, policy, seed, slots,
@@ -498,6 +511,7 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
                                      for g, ph in zip(groups, phases, strict=True)])
     finally:
         stop.set()
+    steal1 = _steal_ms()
     try:
         stalls, worst = found.get(timeout=5.0)
     except Exception:  # the probe died: say so rather than guess
@@ -515,10 +529,15 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
         "p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
         "steps_per_s": steps / wall,
         "client_cpu_s": float(sum(r[3] for r in res)),
-        "service_cpu_s": _cpu_s(service_pid) - svc0 if service_pid else None,
+        "service_cpu_s": cpu_seconds(service_pid) - svc0 if service_pid else None,
         "wall_s": wall,
         "stalls": stalls, "worst_stall_ms": worst,
+        "steal_ms": None if steal0 is None or steal1 is None else steal1 - steal0,
     }
+
+
+def _ms(v) -> str:
+    return "—" if v is None else f"{v:.0f}"
 
 
 def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_ms: float,
@@ -532,9 +551,12 @@ def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_
     ``budget`` (``budget_s`` ran out before the next stage; the capacity is then a
     lower bound).
 
-    With ``rerun_stalled`` a stage that failed while the stall probe saw the machine hold
+    With ``rerun_stalled`` a stage that failed while the machine was not all the service's
+    runs once more at the same size (both are reported): the stall probe saw it hold
     processes for at least the slot less the stage's p99 (enough to push a reply at the
-    p99 past the deadline) runs once more at the same size (both are reported).
+    p99 past the deadline), or the hypervisor took CPU time (steal; it comes in 10 ms
+    ticks, a slot: a CPU taken from the service that long costs every plant in flight
+    its slot, while the probe may run on the other CPU and see nothing).
     """
     from urllib.parse import urlparse
 
@@ -553,18 +575,20 @@ def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_
         offset += n
         ok = st["miss_rate"] <= MISS_LIMIT and (st["p99_ms"] or 1e9) <= slot_ms
         st["held"] = ok
-        # a stage that failed while the machine held every process long enough to push a
-        # reply at the stage's p99 past the deadline measured the machine: it runs once
-        # more (both are reported)
-        st["rerun"] = bool(not ok and not rerun and rerun_stalled
-                           and (st.get("worst_stall_ms") or 0.0)
-                           >= slot_ms - min(st["p99_ms"] or 0.0, slot_ms))
+        # a stage that failed while the machine held processes long enough to push a reply
+        # at the stage's p99 past the deadline, or gave a CPU to another guest, measured
+        # the machine: it runs once more (both are reported)
+        stalled = ((st.get("worst_stall_ms") or 0.0)
+                   >= slot_ms - min(st["p99_ms"] or 0.0, slot_ms)
+                   or (st.get("steal_ms") or 0.0) > 0.0)
+        st["rerun"] = bool(not ok and not rerun and rerun_stalled and stalled)
         stages.append(st)
         log(f"{n:>4} plants, {n_slots} slots: misses {100 * st['miss_rate']:.2f} %, "
             f"p50 {st['p50_ms']:.2f} ms, p99 {st['p99_ms']:.2f} ms, "
             f"{st['steps_per_s']:.0f} steps/s, client CPU {st['client_cpu_s']:.1f} s, service CPU "
             f"{st['service_cpu_s'] if st['service_cpu_s'] is not None else float('nan'):.1f} s, "
-            f"stalls > {STALL_MS:.0f} ms {st['stalls']} (worst {st['worst_stall_ms'] or 0:.1f}) "
+            f"stalls > {STALL_MS:.0f} ms {st['stalls']} (worst {st['worst_stall_ms'] or 0:.1f}),"
+            f" steal {_ms(st.get('steal_ms'))} ms "
             f"{'held' if ok else 'FAILED'}{' (machine stall: once more)' if st['rerun'] else ''}")
         if st["rerun"]:
             rerun = True
@@ -600,20 +624,25 @@ def write_report(res: dict, path: str, command: str) -> None:
              f"Every stage ran at least {res.get('min_steps', 0):,} plant-slots.", "",
              f"Stalls: how often a probe process sleeping 1 ms at a time woke more than "
              f"{STALL_MS:.0f} ms late during the stage, and the worst (ms): the machine holding "
-             "every process, which shows in the misses of any service. A stage that failed "
-             "with a stall of at least the slot less its p99 is run once more at the same "
-             "size.", "",
+             "every process, which shows in the misses of any service. Steal: the CPU time "
+             "the hypervisor gave to other guests during the stage, over all CPUs "
+             "(/proc/stat, in 10 ms ticks): a CPU taken from the service while the probe ran "
+             "on the other shows there, not as a stall. A stage that failed "
+             "with a stall of at least the slot less its p99, or with steal, is run once "
+             "more at the same size.", "",
              "| plants | slots | steps | misses % | p50 ms | p99 ms | steps/s | client CPU s | "
-             "service CPU s | wall s | stalls (worst ms) | held |", "|" + "---:|" * 11 + "---|"]
+             "service CPU s | wall s | stalls (worst ms) | steal ms | held |",
+             "|" + "---:|" * 12 + "---|"]
     for s in res["stages"]:
         svc = "—" if s["service_cpu_s"] is None else f"{s['service_cpu_s']:.1f}"
         stall = ("—" if s.get("stalls") is None
                  else f"{s['stalls']} ({s['worst_stall_ms']:.1f})" if s["stalls"] else "0")
+        steal = "—" if s.get("steal_ms") is None else f"{s['steal_ms']:.0f}"
         held = "yes" if s["held"] else "no, run again (stall)" if s.get("rerun") \
             else "no"
         lines.append(f"| {s['plants']} | {s['slots']} | {s['steps']} | "
                      f"{100 * s['miss_rate']:.2f} | {s['p50_ms']:.2f} | {s['p99_ms']:.2f} | "
                      f"{s['steps_per_s']:.0f} | "
                      f"{s['client_cpu_s']:.1f} | {svc} | {s['wall_s']:.1f} | {stall} | "
-                     f"{held} |")
+                     f"{steal} | {held} |")
     p.write_text("\n".join(lines) + "\n")

@@ -367,13 +367,16 @@ def test_load_stage_over_http_and_zenoh(zenoh_service):
     for transport in ("http", "zenoh"):
         p = _cli("load", "--transport", transport, "--url", svc.url, "--connect", endpoint,
                  "--policy", POLICY, "--slots", "40", "--min-steps", "0", "--start", "5",
-                 "--max-plants", "5", "--workers", "2", "--service-pid", str(svc.proc.pid), "--json", timeout=120)
+                 "--max-plants", "5", "--workers", "2", "--service-pid", str(svc.proc.pid),
+                 "--json", timeout=120)
         assert p.returncode == 0, p.stderr
         st = json.loads(p.stdout)["stages"][0]
         assert st["steps"] == 200 and st["errors"] == 0, st
         # a loaded test machine may miss a slot now and then; the stage still finishes
         assert st["miss_rate"] < 0.1 and st["p50_ms"] < 10.0, st
         assert st["client_cpu_s"] > 0 and st["service_cpu_s"] > 0, st
+        # one stall probe a CPU reported, and the hypervisor's steal was read
+        assert st["stalls"] is not None and st["steal_ms"] is not None, st
 
 
 def test_ramp_runs_a_stalled_stage_once_more(monkeypatch):
@@ -410,6 +413,35 @@ def test_ramp_runs_a_stalled_stage_once_more(monkeypatch):
     assert ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
                    log=lambda *_: None, rerun_stalled=False)["capacity"] == 0
     assert calls == [4]
+
+
+def test_ramp_runs_a_stage_with_steal_once_more(monkeypatch):
+    """A failed stage during which the hypervisor took CPU time (steal) runs again once,
+    however short the probe's stalls were; without steal it ends the ramp."""
+    from sim import load as ld
+
+    script = {4: [(0.01, 10.0), (0.0, 0.0)], 6: [(0.01, 10.0), (0.01, 10.0)],
+              8: [(0.01, 0.0)]}
+    calls = []
+
+    def fake_stage(host, port, n, *a, **k):
+        calls.append(n)
+        miss, steal = script[n].pop(0)
+        return {"plants": n, "slots": 10, "steps": 10 * n, "miss_rate": miss, "errors": 0,
+                "p50_ms": 1.0, "p99_ms": 2.0, "steps_per_s": 1.0, "client_cpu_s": 0.0,
+                "service_cpu_s": None, "wall_s": 1.0, "stalls": 0, "worst_stall_ms": 0.0,
+                "steal_ms": steal}
+
+    monkeypatch.setattr(ld, "stage", fake_stage)
+    res = ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
+                  log=lambda *_: None)
+    assert calls == [4, 4, 6, 6] and res["capacity"] == 4
+    assert [s["rerun"] for s in res["stages"]] == [True, False, True, False]
+    calls.clear()
+    script.update({4: [(0.0, 0.0)], 6: [(0.01, 0.0)]})
+    assert ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
+                   log=lambda *_: None)["capacity"] == 4
+    assert calls == [4, 6]
 
 
 def test_ramp_stages_run_at_least_min_steps_and_say_why_they_ended(monkeypatch):
