@@ -653,3 +653,12 @@ class Plants:
         ctl = self.build(plant_id, config, model_path)
         self.plants[plant_id] = ctl
         return ctl
+
+    def delete(self, plant_id: str) -> PlantController:
+        """Remove a plant (its metrics go with it); returns the removed controller."""
+        try:
+            ctl = self.plants.pop(plant_id)
+        except KeyError:
+            raise PlantNotFoundError(plant_id) from None
+        self.metrics.forget(plant_id)
+        return ctl

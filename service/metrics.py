@@ -120,6 +120,15 @@ class Metrics:
         )
         self._per_plant: dict[str, tuple] = {}
 
+    def forget(self, plant_id: str) -> None:
+        """Drop every series of a deleted plant."""
+        self._per_plant.pop(plant_id, None)
+        self.times.plants.pop(plant_id, None)
+        for m in (self.replays, self.conflicts, self.rejected, self.missed,
+                  self.deadline_misses, self.fallback_steps, self.fallback_active,
+                  self.zenoh_dropped):
+            m.remove_by_labels({"plant": plant_id})
+
     def plant(self, plant_id: str):
         """Bound children of one plant (labels resolved once, not per step)."""
         c = self._per_plant.get(plant_id)

@@ -104,6 +104,17 @@ class StateStore:
         self._since[ctl.id] = 0
         self._queue(ctl)
 
+    def forget(self, plant_id: str) -> None:
+        """A deleted plant: its queued snapshots written first, then its file removed, so
+        that no restart brings it back."""
+        self._wait_durable(plant_id)
+        self._pending.pop(plant_id, None)
+        self._since.pop(plant_id, None)
+        try:
+            self.path(plant_id).unlink(missing_ok=True)
+        except OSError as e:
+            log.error("cannot remove the state file of deleted plant %s: %s", plant_id, e)
+
     def save_all_now(self, controllers) -> None:
         """Drain the queue and write every plant synchronously (graceful shutdown)."""
         self.close()

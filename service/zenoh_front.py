@@ -310,6 +310,17 @@ class ZenohFront:
             if sent[sc.M + n]:
                 self._publish(f"wncs/{plant}/actuator/{n}/cmd", _cmd(s, ctl.u_prev_tx[n]))
 
+    def forget(self, plant_id: str) -> None:
+        """A deleted plant: its open slot and its publishers go (its messages are then
+        dropped as for an unknown plant)."""
+        self._pending.pop(plant_id, None)
+        prefix = f"wncs/{plant_id}/"
+        for key in [k for k in self._pub if k.startswith(prefix)]:
+            try:
+                self._pub.pop(key).undeclare()
+            except Exception:  # the session may be closing
+                pass
+
     def _publish(self, key, payload: bytes):
         pub = self._pub.get(key)
         if pub is None:

@@ -14,7 +14,8 @@ receive timestamp (the latency is the service's and the network's, not the
 generator's). A step counts as a deadline miss when its reply comes later than
 the slot budget or says ``deadline_met: false``. The capacity is the largest
 plant count whose misses stay at or below 0.1 % and whose p99 latency stays
-within the slot. A stage runs at least ``min_steps`` plant-slots (10,000 by
+within the slot. A stage's plants are deleted from the service once its figures
+are taken. A stage runs at least ``min_steps`` plant-slots (10,000 by
 default: 0.1 % is then ten late replies; over 300 slots of two plants it would be
 one, and one stall of the machine fails any stage that short). Loopback only;
 every stage is bounded in slots and time.
@@ -469,6 +470,30 @@ def _stall_probe(stop, out) -> None:
     out.put((n, worst))
 
 
+def _delete_plants(host, port, plant_ids, token=None) -> int:
+    """DELETE a stage's plants from the service once its figures are taken, so that a ramp
+    leaves the service as it found it; returns how many could not be deleted."""
+    auth = f"Authorization: Bearer {token}\r\n" if token else ""
+    c = _Conn(host, port, b"")
+    try:
+        c.open()
+    except OSError:
+        return len(plant_ids)
+    failed = 0
+    try:
+        for k, pid in enumerate(plant_ids):
+            c.head = (f"DELETE /v1/plants/{pid} HTTP/1.1\r\nHost: {host}\r\n{auth}"
+                      "Content-Length: ").encode()
+            try:
+                status, _ = c.call(b"")
+            except OSError:  # the service went away: the rest stay
+                return failed + len(plant_ids) - k
+            failed += status not in (204, 404)
+    finally:
+        c.close()
+    return failed
+
+
 def _steal_ms() -> float | None:
     """CPU time the hypervisor gave to others, summed over CPUs (/proc/stat), ms."""
     try:
@@ -518,6 +543,8 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
         stalls, worst = None, None
     probe.join(timeout=1.0)
     wall = time.perf_counter() - w0
+    service_cpu = cpu_seconds(service_pid) - svc0 if service_pid else None
+    undeleted = _delete_plants(host, port, [pid for g in groups for _, pid in g], token)
     lat = np.concatenate([np.asarray(r[0]) for r in res]) if res else np.array([])
     steps = n_plants * slots
     misses = sum(r[1] for r in res) + sum(r[2] for r in res)
@@ -529,10 +556,11 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
         "p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
         "steps_per_s": steps / wall,
         "client_cpu_s": float(sum(r[3] for r in res)),
-        "service_cpu_s": cpu_seconds(service_pid) - svc0 if service_pid else None,
+        "service_cpu_s": service_cpu,
         "wall_s": wall,
         "stalls": stalls, "worst_stall_ms": worst,
         "steal_ms": None if steal0 is None or steal1 is None else steal1 - steal0,
+        "undeleted": undeleted,
     }
 
 

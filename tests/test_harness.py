@@ -8,6 +8,7 @@ import sys
 import threading
 from http.server import BaseHTTPRequestHandler, HTTPServer
 
+import httpx
 import numpy as np
 import pytest
 
@@ -375,8 +376,11 @@ def test_load_stage_over_http_and_zenoh(zenoh_service):
         # a loaded test machine may miss a slot now and then; the stage still finishes
         assert st["miss_rate"] < 0.1 and st["p50_ms"] < 10.0, st
         assert st["client_cpu_s"] > 0 and st["service_cpu_s"] > 0, st
-        # one stall probe a CPU reported, and the hypervisor's steal was read
+        # the stall probe reported, and the hypervisor's steal was read
         assert st["stalls"] is not None and st["steal_ms"] is not None, st
+        # the stage's plants were deleted afterwards
+        assert st["undeleted"] == 0, st
+        assert httpx.get(f"{svc.url}/v1/plants/load0").status_code == 404
 
 
 def test_ramp_runs_a_stalled_stage_once_more(monkeypatch):

@@ -134,3 +134,45 @@ def test_kill_9_loses_at_most_s_slots(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
+
+
+def test_delete_removes_the_plant_its_state_file_and_metrics(tmp_path):
+    """DELETE: the plant answers 404 afterwards, its series leave /metrics, its state file
+    goes and a restart does not bring it back; the default plant and unknown ids are
+    refused; with a token set, DELETE needs it."""
+    cfg = dict(policy="aoi_greedy+lqr", state={"dir": tmp_path, "every": 1},
+               security={"token": "s3cret"})
+    auth = {"Authorization": "Bearer s3cret"}
+    rng = np.random.default_rng(4)
+    with TestClient(make_app(**cfg)) as c:
+        for pid in ("gone", "kept"):
+            assert c.put(f"/v1/plants/{pid}", json={"policy": "aoi_greedy+lqr"},
+                         headers=auth).status_code == 200
+            _drive(lambda b, pid=pid: c.post(f"/v1/plants/{pid}/step", json=b, headers=auth),
+                   range(3), rng)
+        assert (tmp_path / "gone.json").is_file()
+        assert 'plant="gone"' in c.get("/metrics").text
+        assert c.delete("/v1/plants/gone").status_code == 401
+        r = c.delete("/v1/plants/gone", headers=auth)
+        assert r.status_code == 204 and r.content == b""
+        assert not (tmp_path / "gone.json").exists()
+        assert c.get("/v1/plants/gone/state").status_code == 404
+        body = {"slot": 3, "csi": csi_rows(rng, D, L)}
+        assert c.post("/v1/plants/gone/step", json=body, headers=auth).status_code == 404
+        text = c.get("/metrics").text
+        assert 'plant="gone"' not in text and 'plant="kept"' in text
+        assert c.delete("/v1/plants/gone", headers=auth).status_code == 404
+        r = c.delete("/v1/plants/default", headers=auth)
+        assert r.status_code == 409 and "PUT /v1/plants/default" in r.json()["detail"]
+        assert c.get("/v1/plants/default").status_code == 200
+        # the other plant goes on as before
+        assert c.get("/v1/plants/kept/state").json()["slot"] == 2
+        # a plant of the same id can be made again, from its prior
+        assert c.put("/v1/plants/gone", json={"policy": "aoi_greedy+lqr"},
+                     headers=auth).status_code == 200
+        assert c.get("/v1/plants/gone/state").json()["slot"] is None
+        assert c.delete("/v1/plants/gone", headers=auth).status_code == 204
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["default.json", "kept.json"]
+    with TestClient(make_app(**cfg)) as c:
+        assert c.get("/v1/plants/gone").status_code == 404
+        assert c.get("/v1/plants/kept/state").json()["slot"] == 2

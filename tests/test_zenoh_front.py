@@ -261,3 +261,31 @@ def test_drain_steps_the_closed_slots_together_and_keeps_each_plants_order():
                        for x in svc.metrics.zenoh_dropped.collect()[0].samples
                        if x.name.endswith("_total")}
             assert dropped.get(("g0", "late")) == 1
+
+
+def test_a_deleted_plant_is_unknown_to_the_zenoh_front(front):
+    """After DELETE, the plant's publishers are gone and its messages are dropped as for an
+    unknown plant; a plant made again under the same id starts from its first slot."""
+    client, session = front
+    client.put("/v1/plants/temp", json={"policy": "aoi_greedy+lqr"})
+    schedules: queue.Queue = queue.Queue()
+    sub = session.declare_subscriber("wncs/temp/schedule",
+                                     lambda s: schedules.put(json.loads(s.payload.to_bytes())))
+    time.sleep(0.3)
+    rng = np.random.default_rng(3)
+    session.put("wncs/temp/csi", json.dumps({"slot": 0, "csi": csi_rows(rng, D, L)}))
+    assert schedules.get(timeout=5)["slot"] == 0
+    front_ = client.app.state.svc.zenoh
+    assert any(k.startswith("wncs/temp/") for k in front_._pub)
+    assert client.delete("/v1/plants/temp").status_code == 204
+    assert not any(k.startswith("wncs/temp/") for k in front_._pub)
+    assert "temp" not in front_._pending
+    session.put("wncs/temp/csi", json.dumps({"slot": 1, "csi": csi_rows(rng, D, L)}))
+    time.sleep(0.3)
+    text = client.get("/metrics").text
+    assert _metric(text, 'wncs_zenoh_dropped_total{plant="?",reason="unknown_plant"}') == 1
+    assert schedules.empty()
+    client.put("/v1/plants/temp", json={"policy": "aoi_greedy+lqr"})
+    session.put("wncs/temp/csi", json.dumps({"slot": 7, "csi": csi_rows(rng, D, L)}))
+    assert schedules.get(timeout=5)["slot"] == 7
+    sub.undeclare()
