@@ -86,8 +86,10 @@ def main(argv=None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     app = create_app()
     app.dependency_overrides[get_settings] = lambda: settings
+    # no X-Forwarded-* handling: nothing here reads the client's address, and the
+    # middleware would cost every step request its pass over the headers
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                access_log=False, lifespan="on")
+                access_log=False, lifespan="on", proxy_headers=False)
     return 0
 
 

@@ -7,6 +7,7 @@ Nothing heavy happens at import time; :func:`create_app` only wires routes.
 from __future__ import annotations
 
 import gc
+import inspect
 import logging
 from contextlib import asynccontextmanager
 
@@ -201,6 +202,16 @@ def _install_handlers(app: FastAPI) -> None:
         return JSONResponse({"detail": "internal error"}, status_code=500)
 
 
+def _no_telemetry() -> dict:
+    """FastAPI's own OpenTelemetry instrumentation, off where this FastAPI has it: with it
+    on, every request asks the OpenTelemetry providers whether any is configured, which
+    costs the slot path microseconds for nothing (the service's metrics are /metrics)."""
+    if "telemetry" not in inspect.signature(FastAPI.__init__).parameters:
+        return {}
+    return {"telemetry": {"tracing": False, "metrics": False, "logs": False,
+                          "operation_spans": False}}
+
+
 def create_app() -> FastAPI:
     app = FastAPI(
         title="wncs-edge",
@@ -208,6 +219,7 @@ def create_app() -> FastAPI:
         summary="Edge controller for wireless networked control systems: mKF, GCA-DRL "
         "codesign, max-weight channel matching.",
         lifespan=lifespan,
+        **_no_telemetry(),
     )
     app.include_router(step.router)
     app.include_router(plants.router)
