@@ -383,6 +383,14 @@ def test_load_stage_over_http_and_zenoh(zenoh_service):
         assert httpx.get(f"{svc.url}/v1/plants/load0").status_code == 404
 
 
+def _stage_result(n, slots=10, miss=0.0, stall=0.0, steal=None) -> dict:
+    """What :func:`sim.load.stage` returns, for ramps run on scripted stages."""
+    return {"plants": n, "slots": slots, "steps": slots * n, "miss_rate": miss, "errors": 0,
+            "p50_ms": 1.0, "p99_ms": 2.0, "steps_per_s": 1.0, "client_cpu_s": 0.0,
+            "service_cpu_s": None, "wall_s": 1.0, "stalls": int(stall > 0),
+            "worst_stall_ms": stall, "steal_ms": steal}
+
+
 def test_ramp_runs_a_stalled_stage_once_more(monkeypatch):
     """A stage that failed while the machine stalled for the slot less the p99 (8 ms here)
     runs again once; a failure without such a stall, or a second one, ends the ramp."""
@@ -396,10 +404,7 @@ def test_ramp_runs_a_stalled_stage_once_more(monkeypatch):
     def fake_stage(host, port, n, *a, **k):
         calls.append(n)
         miss, stall = script[n].pop(0)
-        return {"plants": n, "slots": 10, "steps": 10 * n, "miss_rate": miss, "errors": 0,
-                "p50_ms": 1.0, "p99_ms": 2.0, "steps_per_s": 1.0, "client_cpu_s": 0.0,
-                "service_cpu_s": None, "wall_s": 1.0, "stalls": int(stall > 0),
-                "worst_stall_ms": stall}
+        return _stage_result(n, miss=miss, stall=stall)
 
     monkeypatch.setattr(ld, "stage", fake_stage)
     res = ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
@@ -431,10 +436,7 @@ def test_ramp_runs_a_stage_with_steal_once_more(monkeypatch):
     def fake_stage(host, port, n, *a, **k):
         calls.append(n)
         miss, steal = script[n].pop(0)
-        return {"plants": n, "slots": 10, "steps": 10 * n, "miss_rate": miss, "errors": 0,
-                "p50_ms": 1.0, "p99_ms": 2.0, "steps_per_s": 1.0, "client_cpu_s": 0.0,
-                "service_cpu_s": None, "wall_s": 1.0, "stalls": 0, "worst_stall_ms": 0.0,
-                "steal_ms": steal}
+        return _stage_result(n, miss=miss, steal=steal)
 
     monkeypatch.setattr(ld, "stage", fake_stage)
     res = ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
@@ -457,11 +459,7 @@ def test_ramp_stages_run_at_least_min_steps_and_say_why_they_ended(monkeypatch):
 
     def fake_stage(host, port, n, scenario, policy, seed, slots, *a, **k):
         seen.append((n, slots))
-        miss = 0.01 if n >= 8 else 0.0
-        return {"plants": n, "slots": slots, "steps": slots * n, "miss_rate": miss,
-                "errors": 0, "p50_ms": 1.0, "p99_ms": 2.0, "steps_per_s": 1.0,
-                "client_cpu_s": 0.0, "service_cpu_s": None, "wall_s": 1.0, "stalls": 0,
-                "worst_stall_ms": 0.0}
+        return _stage_result(n, slots, miss=0.01 if n >= 8 else 0.0)
 
     monkeypatch.setattr(ld, "stage", fake_stage)
     res = ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 300, 10.0, 3, 2, 20, 1,

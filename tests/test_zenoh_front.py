@@ -142,12 +142,18 @@ def _metric(text, name):
     return 0.0
 
 
+def _schedules(session, plant):
+    """A queue of the plant's published schedules (parsed) and its subscriber, declared."""
+    schedules: queue.Queue = queue.Queue()
+    sub = session.declare_subscriber(f"wncs/{plant}/schedule",
+                                     lambda s: schedules.put(json.loads(s.payload.to_bytes())))
+    time.sleep(0.3)  # the subscription propagates to the service's session
+    return schedules, sub
+
+
 def test_pubsub_gap_and_unscheduled_packets(front):
     client, session = front
-    schedules: queue.Queue = queue.Queue()
-    sub = session.declare_subscriber("wncs/default/schedule",
-                                     lambda s: schedules.put(json.loads(s.payload.to_bytes())))
-    time.sleep(0.3)
+    schedules, sub = _schedules(session, "default")
     rng = np.random.default_rng(2)
     session.put("wncs/default/csi", json.dumps({"slot": 1, "csi": csi_rows(rng, D, L)}))
     rep = schedules.get(timeout=5)
@@ -268,10 +274,7 @@ def test_a_deleted_plant_is_unknown_to_the_zenoh_front(front):
     unknown plant; a plant made again under the same id starts from its first slot."""
     client, session = front
     client.put("/v1/plants/temp", json={"policy": "aoi_greedy+lqr"})
-    schedules: queue.Queue = queue.Queue()
-    sub = session.declare_subscriber("wncs/temp/schedule",
-                                     lambda s: schedules.put(json.loads(s.payload.to_bytes())))
-    time.sleep(0.3)
+    schedules, sub = _schedules(session, "temp")
     rng = np.random.default_rng(3)
     session.put("wncs/temp/csi", json.dumps({"slot": 0, "csi": csi_rows(rng, D, L)}))
     assert schedules.get(timeout=5)["slot"] == 0
