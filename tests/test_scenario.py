@@ -370,3 +370,16 @@ def test_cli_refuses_bad_scenario_one_line(tmp_path, spoil):
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1, proc.stderr
     assert f"field '{field}'" in lines[0], lines[0]
+
+
+def test_derived_tables_belong_to_one_scenario_object():
+    """The content hash is computed once per object; a scenario made from another with
+    dataclasses.replace gets its own derived tables, hash included."""
+    import dataclasses
+
+    sc = scn.load(SCENARIOS / "L5-N5-M5.json")
+    h = sc.content_hash()
+    assert sc.content_hash() is h  # the cached string
+    other = dataclasses.replace(sc, A=sc.A * 1.0001)
+    assert other.content_hash() != h
+    assert dataclasses.replace(sc).content_hash() == h

@@ -77,7 +77,8 @@ class Scenario:
     beta: float = 0.99
     slot_ms: float = 10.0
     version: int = VERSION
-    _derived: dict = field(default_factory=dict, repr=False, compare=False)
+    # derived tables, made once per object (dataclasses.replace starts a new one)
+    _derived: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def D(self) -> int:
@@ -143,12 +144,15 @@ class Scenario:
         }
 
     def content_hash(self) -> str:
-        """SHA-256 of the canonical JSON of every field but ``name`` and ``recipe``."""
-        d = self.to_dict()
-        d.pop("name")
-        d.pop("recipe")
-        blob = json.dumps(d, sort_keys=True, separators=(",", ":")).encode()
-        return hashlib.sha256(blob).hexdigest()
+        """SHA-256 of the canonical JSON of every field but ``name`` and ``recipe``
+        (computed once, like the other derived tables: a scenario is not changed in place)."""
+        if "hash" not in self._derived:
+            d = self.to_dict()
+            d.pop("name")
+            d.pop("recipe")
+            blob = json.dumps(d, sort_keys=True, separators=(",", ":")).encode()
+            self._derived["hash"] = hashlib.sha256(blob).hexdigest()
+        return self._derived["hash"]
 
 
 # --------------------------------------------------------------------------- validation
