@@ -391,62 +391,62 @@ def _stage_result(n, slots=10, miss=0.0, stall=0.0, steal=None) -> dict:
             "worst_stall_ms": stall, "steal_ms": steal}
 
 
-def test_ramp_runs_a_stalled_stage_once_more(monkeypatch):
-    """A stage that failed while the machine stalled for the slot less the p99 (8 ms here)
-    runs again once; a failure without such a stall, or a second one, ends the ramp."""
+def _scripted_ramp(monkeypatch, script, what):
+    """``ramp`` over scripted stages: ``script`` maps a plant count to what each attempt
+    at that size gives, ``(miss rate, value)``, the value going to ``what`` ("stall" or
+    "steal"). Returns ``run(**kwargs)`` (the ramp from 4 plants in steps of 2) and the
+    list of plant counts the stages were called with."""
     from sim import load as ld
 
-    script = {  # plants → what each attempt at that size gives (miss rate, worst stall ms)
-        4: [(0.0, 0.0)], 6: [(0.01, 12.0), (0.0, 0.0)], 8: [(0.01, 15.0), (0.01, 15.0)],
-    }
     calls = []
 
     def fake_stage(host, port, n, *a, **k):
         calls.append(n)
-        miss, stall = script[n].pop(0)
-        return _stage_result(n, miss=miss, stall=stall)
+        miss, value = script[n].pop(0)
+        return _stage_result(n, miss=miss, **{what: value})
 
     monkeypatch.setattr(ld, "stage", fake_stage)
-    res = ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
-                  log=lambda *_: None)
+
+    def run(**kw):
+        return ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
+                       log=lambda *_: None, **kw)
+
+    return run, calls
+
+
+def test_ramp_runs_a_stalled_stage_once_more(monkeypatch):
+    """A stage that failed while the machine stalled for the slot less the p99 (8 ms here)
+    runs again once; a failure without such a stall, or a second one, ends the ramp."""
+    script = {  # plants → what each attempt at that size gives (miss rate, worst stall ms)
+        4: [(0.0, 0.0)], 6: [(0.01, 12.0), (0.0, 0.0)], 8: [(0.01, 15.0), (0.01, 15.0)],
+    }
+    run, calls = _scripted_ramp(monkeypatch, script, "stall")
+    res = run()
     assert calls == [4, 6, 6, 8, 8]
     assert res["capacity"] == 6
     assert [s["rerun"] for s in res["stages"]] == [False, True, False, True, False]
     calls.clear()
     script.update({4: [(0.01, 3.0)]})
-    assert ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
-                   log=lambda *_: None)["capacity"] == 0
+    assert run()["capacity"] == 0
     assert calls == [4]
     calls.clear()
     script.update({4: [(0.01, 30.0)]})
-    assert ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
-                   log=lambda *_: None, rerun_stalled=False)["capacity"] == 0
+    assert run(rerun_stalled=False)["capacity"] == 0
     assert calls == [4]
 
 
 def test_ramp_runs_a_stage_with_steal_once_more(monkeypatch):
     """A failed stage during which the hypervisor took CPU time (steal) runs again once,
     however short the probe's stalls were; without steal it ends the ramp."""
-    from sim import load as ld
-
     script = {4: [(0.01, 10.0), (0.0, 0.0)], 6: [(0.01, 10.0), (0.01, 10.0)],
               8: [(0.01, 0.0)]}
-    calls = []
-
-    def fake_stage(host, port, n, *a, **k):
-        calls.append(n)
-        miss, steal = script[n].pop(0)
-        return _stage_result(n, miss=miss, steal=steal)
-
-    monkeypatch.setattr(ld, "stage", fake_stage)
-    res = ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
-                  log=lambda *_: None)
+    run, calls = _scripted_ramp(monkeypatch, script, "steal")
+    res = run()
     assert calls == [4, 4, 6, 6] and res["capacity"] == 4
     assert [s["rerun"] for s in res["stages"]] == [True, False, True, False]
     calls.clear()
     script.update({4: [(0.0, 0.0)], 6: [(0.01, 0.0)]})
-    assert ld.ramp("http://127.0.0.1:1", "x", "gca", 0, 10, 10.0, 4, 2, 20, 1,
-                   log=lambda *_: None)["capacity"] == 4
+    assert run()["capacity"] == 4
     assert calls == [4, 6]
 
 
