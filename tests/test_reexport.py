@@ -11,6 +11,7 @@ pytest.importorskip("onnxruntime")
 
 from sim.calibrate import load_loss_rates  # noqa: E402
 from sim.paths import scenario_path  # noqa: E402
+from training import builder  # noqa: E402
 from training import reexport as rx  # noqa: E402
 from training.policies import (  # noqa: E402
     _masked_system,
@@ -120,10 +121,26 @@ def test_a_wrong_rebuild_fails_and_writes_nothing(tmp_path, monkeypatch):
     assert not out.exists() and not list(tmp_path.iterdir())
     model = onnx.load(str(src))
     with monkeypatch.context() as m:  # the sa_aoi loss rates ignored: LQR base gain
-        m.setattr(rx, "modified_lqr", lambda *a: type("Sol", (), {"converged": False})())
+        m.setattr(builder, "modified_lqr", lambda *a: type("Sol", (), {"converged": False})())
         with pytest.raises(rx.ReexportError, match="buffer actor.g_scale .* differs"):
             rx.rebuild(model)
     drop = next(i for i in model.graph.initializer if i.name == "actor.ctrl_branch.3.weight")
     model.graph.initializer.remove(drop)
     with pytest.raises(rx.ReexportError, match="not in the model.*ctrl_branch.3.weight"):
         rx.rebuild(model)
+
+
+@pytest.mark.parametrize("path", sorted(MODELS.glob("gca-*.onnx")), ids=lambda p: p.stem)
+def test_every_shipped_actor_is_rebuilt_by_the_training_builder(path):
+    """training.builder makes each shipped actor again from its stored config (including one
+    that predates fields added since): every buffer the file holds is rebuilt equal, and
+    the rebuilt actor gives the file's outputs on rollout and random states."""
+    model = onnx.load(str(path))
+    actor, sc, meta, rebuilt = rx.rebuild(model, path.name)
+    assert actor.control_output == meta["control_output"]
+    feeds = rx.verification_states(path, sc, episodes=1, n_random=256)
+    old = rx._run(rx._session(model), feeds, ["a_com", "a_ctrl"])
+    with torch.no_grad():
+        t = {k: torch.from_numpy(v) for k, v in feeds.items() if k != "aoi" or actor.use_aoi}
+        a_com, a_ctrl = actor(**t)
+    rx.compare(old, {"a_com": a_com.numpy(), "a_ctrl": a_ctrl.numpy()}, 1e-4, path.name)

@@ -403,3 +403,60 @@ def test_auto_teacher_is_the_better_heuristic_on_held_out_train_episodes(tmp_pat
     # validated before cloning and after each 10 of the 20 steps; the best one is kept
     assert "behaviour cloning step 10:" in log and "behaviour cloning step 20:" in log
     assert "behaviour cloning keeps step" in log
+
+
+
+@pytest.mark.parametrize("algo,kw,name,mapping,shape", [
+    ("gca", {}, "gca", "gca", (SC.D, SC.L)),
+    ("td3_ctrl", {"scheduler": "round_robin"}, "round_robin+td3_ctrl", "fixed:round_robin",
+     None),
+    ("td3_prio", {"controller": "lqr"}, "td3_prio+lqr", "prio", (SC.D,)),
+    ("td3_prio", {"controller": "td3"}, "td3_prio+td3_ctrl", "prio", (SC.D,)),
+    ("single_td3", {"mapping": "round"}, "single_td3_round", "round", (SC.L,)),
+    ("single_td3", {"mapping": "thresh"}, "single_td3_thresh", "thresh", (SC.D, SC.L)),
+    ("single_td3", {"mapping": "prio"}, "single_td3_prio", "prio", (SC.D,)),
+])
+def test_each_algorithm_names_its_policy_mapping_and_scheduling_head(algo, kw, name, mapping,
+                                                                       shape):
+    from training.algos import make_algorithm
+
+    a = make_algorithm(TrainConfig(algo=algo, **kw))
+    assert a.name == algo and a.policy_name() == name and a.mapping_meta() == mapping
+    assert a.com_shape(SC) == shape and a.shared_trunk == (algo == "single_td3")
+    assert a.clones_teacher == (algo == "gca")
+    assert (a.scheduler(SC) is not None) == (algo == "td3_ctrl")
+
+
+def test_the_builder_gives_each_algorithm_its_base_gain_and_control_output():
+    from training.algos import make_algorithm
+    from training.builder import base_gains, gain_bound
+    from wncs.lqr import dlqr, modified_lqr
+
+    lr = load_loss_rates(SC)
+    A, B, Q, R, beta = SC.A, SC.B, SC.Q, SC.R, SC.beta
+
+    def gains(**kw):
+        algo = make_algorithm(TrainConfig(**{"control_output": "gain", "com_prior": True, **kw}))
+        return algo, base_gains(SC, algo, lr)
+
+    algo, g = gains()
+    sa = modified_lqr(A, B, Q, R, beta, lr["sa_aoi"])
+    np.testing.assert_allclose(g.F, sa.F)
+    np.testing.assert_allclose(g.S, sa.S)
+    np.testing.assert_allclose(g.g_scale, gain_bound(g.subset_gain, sa.F))
+    assert algo.control_output("voi") == "gain" and algo.control_output("alt_aoi") == "turns"
+    assert algo.com_prior("voi") == "voi" and algo.com_prior("sa_aoi") == "aoi"
+    _, g = gains(algo="td3_ctrl", scheduler="round_robin")
+    np.testing.assert_allclose(g.F, modified_lqr(A, B, Q, R, beta, lr["round_robin"]).F)
+    algo, g = gains(algo="td3_prio", controller="lqr")
+    np.testing.assert_allclose(g.F, dlqr(A, B, Q, R, beta)[0])
+    np.testing.assert_allclose(g.S, sa.S)  # the cloning target stays sa_lqr's
+    assert algo.control_output("voi") == "fixed" and algo.com_prior("voi") is None
+    _, g = gains(algo="td3_prio", controller="modified_lqr")
+    np.testing.assert_allclose(g.F, modified_lqr(A, B, Q, R, beta, lr["aoi_greedy"]).F)
+    # the bound covers every subset's gain: 1.5 × the largest deviation, plus 5 % of max |F|
+    G, H = g.subset_gain.G, g.subset_gain.H
+    for m in ([True] * SC.N, [True, False] * (SC.N // 2) + [True] * (SC.N % 2)):
+        m = np.array(m)
+        Fm = np.linalg.solve(G[np.ix_(m, m)], H[m])
+        assert np.all(np.abs(Fm - g.F[m]) * 1.5 <= g.g_scale[m] + 1e-12)

@@ -16,6 +16,12 @@ CONTROL_OUTPUTS = ("linear", "tanh", "residual", "gain", "subset", "fixed", "tur
 MAPPINGS = ("round", "thresh", "prio")
 TEACHERS = ("sa_aoi", "voi", "alt_aoi")  # each + sa_lqr; --teacher may also be auto
 
+# Episode ids of the TRAIN-purpose streams: training episodes count from 0, the held-out
+# ones from here (never the EVAL seeds).
+VAL_EPISODE0 = 1_000_000  # validation
+STATS_EPISODE0 = 2_000_000  # normalisation statistics
+SELECTION_EPISODE0 = 3_000_000  # teacher choice and model selection between runs
+
 
 @dataclass
 class TrainConfig:

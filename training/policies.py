@@ -6,7 +6,7 @@ AoI (B, M+N)) and does its own input normalisation (symlog-scaled x̂, P and u,
 log10 CSI, log1p AoI) and output scaling, so that the exported ONNX graph is the
 policy (STYLE item 6).
 
-Scheduling outputs by algorithm (``com_shape``): gca (M+N, L) sigmoid weights;
+Scheduling outputs by algorithm (``training.algos``): gca (M+N, L) sigmoid weights;
 td3_prio and single_td3 ``prio`` (M+N,) priorities; single_td3 ``thresh`` (M+N, L);
 ``round`` (L,); td3_ctrl none (a zero (M+N, L) placeholder in the export).
 """
@@ -112,25 +112,13 @@ class Features(nn.Module):
         return torch.cat(parts, dim=1)
 
 
-def com_shape(algo: str, mapping: str, M: int, N: int, L: int):
-    """Shape of the scheduling output, None when the algorithm has no scheduling head."""
-    D = M + N
-    if algo == "gca":
-        return (D, L)
-    if algo == "td3_prio":
-        return (D,)
-    if algo == "single_td3":
-        return {"round": (L,), "thresh": (D, L), "prio": (D,)}[mapping]
-    return None
-
-
 class Actor(nn.Module):
     """Dual-branch actor: scheduling branch → sigmoid a_com, control branch → a_ctrl (B, N).
 
     Parameters
     ----------
     com : tuple or None
-        Shape of a_com (see :func:`com_shape`).
+        Shape of a_com (``training.algos.Algorithm.com_shape``), None for no scheduling head.
     control_output : str
         ``linear`` u = u_scale·h; ``tanh`` u = u_max·tanh(h); ``residual``
         u = −F x̂ + u_scale·tanh(h); ``gain`` u = −(F + g_scale ⊙ tanh(H(s))) x̂;

@@ -5,9 +5,9 @@
 
 A shipped model's run directory and checkpoint may be gone; its ONNX file still holds
 the training config (metadata ``config``) and the trained parameters (initializers
-``actor.…``). The actor is rebuilt as :class:`training.train.Trainer` builds it —
-buffers (F, Gs, H, the VoI matrices, g_scale) from the scenario and its stored loss
-rates, the input scales and the teacher from the model — the parameters are loaded,
+``actor.…``). The actor is rebuilt by :func:`training.builder.build_actor`, as training
+builds it — buffers (F, Gs, H, the VoI matrices, g_scale) from the scenario and its
+stored loss rates, the input scales and the teacher from the model — the parameters are loaded,
 and it is exported with :func:`training.export.export_actor`, every metadata key kept
 and ``reexported_from_sha256``, ``reexport_git_commit`` and ``solver`` added.
 Nothing is written unless the rebuilt actor, and then the new file, reproduce the old
@@ -27,7 +27,6 @@ import os
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import onnx
@@ -36,16 +35,18 @@ from onnx import numpy_helper
 
 from sim.calibrate import load_loss_rates
 from sim.env import EVAL, BatchedEnv, run_policy
+from sim.evaluate import evaluate_policy, paired
 from sim.onnx_policy import INPUTS, OnnxPolicy
 from sim.paths import scenario_path
-from wncs.lqr import SubsetGain, dlqr, modified_lqr
 from wncs.modelmeta import check_model_metadata
 from wncs.policies import Observation
 from wncs.scenario import load
 
+from .algos import make_algorithm
+from .builder import base_gains, build_actor
 from .config import TrainConfig
 from .export import export_actor, git_commit
-from .policies import Actor, com_shape
+from .policies import Actor
 
 MASK = "turn_mask"  # the extra graph output of :func:`with_mask_output`
 
@@ -68,67 +69,27 @@ def named_arrays(model: onnx.ModelProto) -> dict:
     return arrays
 
 
-def build_actor(cfg: TrainConfig, sc, meta: dict, arrays: dict) -> Actor:
-    """The untrained actor exactly as :class:`training.train.Trainer` constructs it.
-
-    The teacher comes from the model's metadata (``auto`` chose it on episodes that are
-    not rerun here) and the normalisation statistics from its initializers (they come
-    from a heuristic run, stored in the graph); everything else from the scenario.
-    """
-    A, B, Q, R, beta = sc.A, sc.B, sc.Q, sc.R, sc.beta
-    loss_rates = load_loss_rates(sc)
-    F_lqr, S_lqr = dlqr(A, B, Q, R, beta)
-    sched_for_rates = cfg.scheduler if cfg.algo == "td3_ctrl" else "sa_aoi"
-    F_base, S_base = F_lqr, S_lqr
-    if loss_rates and sched_for_rates in loss_rates:
-        sol = modified_lqr(A, B, Q, R, beta, loss_rates[sched_for_rates])
-        if sol.converged:
-            F_base, S_base = sol.F, sol.S
-    has_heuristic = bool(loss_rates and "sa_aoi" in loss_rates)
+def model_teacher(cfg: TrainConfig, sc, meta: dict) -> str:
+    """The teacher the actor was built for: the model's metadata (``auto`` chose it on
+    episodes that are not rerun here), else the config's; sa_aoi for ``auto`` without one."""
     teacher = meta.get("teacher") or ("sa_aoi" if cfg.teacher == "auto" else cfg.teacher)
-    if has_heuristic and cfg.teacher != "auto" and teacher != cfg.teacher:
+    loss_rates = load_loss_rates(sc)
+    if loss_rates and "sa_aoi" in loss_rates and cfg.teacher != "auto" and \
+            teacher != cfg.teacher:
         raise ReexportError(f"metadata teacher '{teacher}' is not the config's "
                             f"'{cfg.teacher}'")
-    subset_gain = SubsetGain(A, B, R, S_base, beta)
-    if cfg.algo == "td3_prio" and cfg.controller != "td3":
-        F_base = F_lqr
-        if cfg.controller == "modified_lqr":
-            F_base = modified_lqr(A, B, Q, R, beta, loss_rates["aoi_greedy"]).F
-    com = com_shape(cfg.algo, cfg.mapping, sc.M, sc.N, sc.L)
-    control = cfg.control_output
-    if cfg.algo == "td3_prio" and cfg.controller != "td3":
-        control = "fixed"
-    if cfg.algo == "gca" and cfg.com_prior and teacher == "alt_aoi" and control == "gain":
-        control = "turns"
-    if control != meta.get("control_output", control):
-        raise ReexportError(f"the config gives control output '{control}', the model says "
-                            f"'{meta['control_output']}'")
+    return teacher
+
+
+def stored_scales(arrays: dict) -> dict:
+    """The input scales of the in-graph normalisation, from the model's initializers (they
+    come from a heuristic run that is not rerun here)."""
     try:
-        st = {k: float(arrays[f"actor.features.{k}"]) for k in ("x_scale", "p_scale", "u_scale")}
+        return {k: float(arrays[f"actor.features.{k}"]) for k in ("x_scale", "p_scale",
+                                                                   "u_scale")}
     except KeyError as e:
         raise ReexportError(f"the model has no initializer {e}; it is not a training "
                             f"export") from None
-    # Trainer._g_scale reads only .sc and .subset_gain
-    g_scale = train_g_scale(SimpleNamespace(sc=sc, subset_gain=subset_gain), F_base)
-    return Actor(sc.K, sc.M, sc.N, sc.L, com=com, control_output=control,
-                 cascade=cfg.cascade, layernorm=cfg.layernorm, hidden=cfg.hidden,
-                 use_aoi=cfg.aoi, shared=cfg.algo == "single_td3",
-                 x_scale=st["x_scale"], p_scale=st["p_scale"], u_scale=st["u_scale"],
-                 u_max=20.0 * st["u_scale"], F=F_base,
-                 g_scale=g_scale * (0.25 if control == "subset" else 1),
-                 subset=(subset_gain.G, subset_gain.H),
-                 radio=(10.0 ** ((sc.p_max_dbm - sc.noise_dbm) / 10.0), sc.rate,
-                        sc.blocklength) if cfg.kappa_feature else None,
-                 voi={"C": sc.C, "S": S_base, "V": sc.V, "B": B, "A": A, "R": R}
-                 if cfg.voi_feature else None,
-                 com_prior={"voi": "voi", "sa_aoi": "aoi", "alt_aoi": "alt"}[teacher]
-                 if cfg.com_prior and cfg.algo == "gca" else None)
-
-
-def train_g_scale(trainer, F_base):
-    from .train import Trainer
-
-    return Trainer._g_scale(trainer, F_base)
 
 
 def load_parameters(actor: Actor, arrays: dict, rtol: float = 1e-5) -> list[str]:
@@ -282,7 +243,15 @@ def rebuild(model: onnx.ModelProto, name: str = "model"):
     sc = load(scenario_path(cfg.scenario))
     check_model_metadata(meta, sc, name)
     arrays = named_arrays(model)
-    actor = build_actor(cfg, sc, meta, arrays)
+    algo = make_algorithm(cfg)
+    teacher = model_teacher(cfg, sc, meta)
+    control = algo.control_output(teacher)
+    if control != meta.get("control_output", control):
+        raise ReexportError(f"the config gives control output '{control}', the model says "
+                            f"'{meta['control_output']}'")
+    scales = stored_scales(arrays)
+    gains = base_gains(sc, algo, load_loss_rates(sc))
+    actor = build_actor(cfg, sc, algo, gains, teacher, scales)
     rebuilt = load_parameters(actor, arrays)
     return actor.eval(), sc, meta, rebuilt
 
@@ -348,21 +317,18 @@ def latency(paths, feeds_b1: list, runs: int = 3000, warmup: int = 200) -> dict:
 def measure(old, new, episodes: int = 100, seed: int = 0, runs: int = 3000) -> dict:
     """Node counts, latencies and the SPEC §2 J (EVAL, seed 0) of both, with the paired
     difference new − old over the same episodes."""
-    from .train import evaluate, paired
-
     meta = dict(_session(old).get_modelmeta().custom_metadata_map)
     sc = load(scenario_path(json.loads(meta["config"])["scenario"]))
     feeds = verification_states(old, sc, 2, n_random=0)
     b1 = [{k: v[i:i + 1] for k, v in feeds.items()} for i in range(0, len(feeds["x_hat"]), 7)]
     res = {"nodes": {"old": node_counts(old), "new": node_counts(new)},
            "latency": latency([old, new], b1, runs)}
-    ev = {k: evaluate(OnnxPolicy(p, sc), sc, episodes, seed) for k, p in (("old", old),
-                                                                           ("new", new))}
+    ev = {k: evaluate_policy(sc, OnnxPolicy(p, sc), episodes, seed)
+          for k, p in (("old", old), ("new", new))}
     res["J"] = {k: {"J": v["J"], "J_se": v["J_se"]} for k, v in ev.items()}
-    res["J"]["paired_new_minus_old"] = paired(ev["new"]["per_episode"],
-                                              ev["old"]["per_episode"])
-    res["J"]["episodes_identical"] = int(np.sum(ev["new"]["per_episode"]
-                                                == ev["old"]["per_episode"]))
+    res["J"]["paired_new_minus_old"] = paired(ev["new"], ev["old"])
+    res["J"]["episodes_identical"] = int(np.sum(np.asarray(ev["new"]["episode_J"])
+                                                == np.asarray(ev["old"]["episode_J"])))
     return res
 
 

@@ -32,10 +32,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from sim.env import TRAIN
-from sim.evaluate import evaluate, loss_rates_for, paired_ratio
+from sim.evaluate import evaluate, evaluate_policy, loss_rates_for, paired
 from sim.onnx_policy import OnnxPolicy
 from sim.paper import SCALES, TABLE2, TABLE3
 from sim.paths import MODELS, RESULTS, ROOT, scenario_path
@@ -44,7 +42,6 @@ from wncs.scenario import load
 from .config import TrainConfig
 from .export import git_commit
 from .train import config_from_args, parse_args
-from .train import evaluate as evaluate_on
 
 EPISODES, SEED = 100, 0  # SPEC §2 evaluation
 REFERENCE = "sa_aoi+sa_lqr"
@@ -259,7 +256,7 @@ class Evaluator:
             return {"J": None, "status": "not converged", "info": r.get("info")}
         e = {"J": r["J"], "J_se": r["J_se"], "J_true": r["J_true"], "parts": r["parts"],
              "status": "ok"}
-        e[f"paired_vs_{REFERENCE}"] = paired_ratio(r, self.reference())
+        e[f"paired_vs_{REFERENCE}"] = paired(r, self.reference())
         return e
 
     def by_name(self, name: str) -> dict:
@@ -274,7 +271,7 @@ class Evaluator:
         r = evaluate(self.sc, name, EPISODES, SEED, policy=OnnxPolicy(path, self.sc))
         e = self.entry(r)
         if teacher and r.get("J") is not None:
-            e["paired_vs_teacher"] = paired_ratio(r, self.named(f"{teacher}+sa_lqr"))
+            e["paired_vs_teacher"] = paired(r, self.named(f"{teacher}+sa_lqr"))
         return e
 
 
@@ -411,12 +408,11 @@ SHIP_EPISODE0, SHIP_EPISODES = 3_001_000, 500
 
 def ship_check(sc, shipped: Path, new: Path) -> dict:
     """The new actor's J minus the shipped one's on the same held-out TRAIN episodes."""
-    a, b = (evaluate_on(OnnxPolicy(p, sc), sc, SHIP_EPISODES, SEED, TRAIN, SHIP_EPISODE0)
-            for p in (shipped, new))
-    d = b["per_episode"] - a["per_episode"]
+    a, b = (evaluate_policy(sc, OnnxPolicy(p, sc), SHIP_EPISODES, SEED, purpose=TRAIN,
+                            episode0=SHIP_EPISODE0) for p in (shipped, new))
+    d = paired(b, a)
     return {"episodes": SHIP_EPISODES, "episode0": SHIP_EPISODE0, "shipped_J": a["J"],
-            "new_J": b["J"], "diff": float(d.mean()),
-            "diff_se": float(d.std(ddof=1) / np.sqrt(d.size))}
+            "new_J": b["J"], "diff": d["diff"], "diff_se": d["diff_se"]}
 
 
 def shipped_gca(ev: Evaluator, scenario: str, row: Row) -> dict | None:
