@@ -367,6 +367,9 @@ def main(argv=None) -> int:
     dm.add_argument("--slot-ms", type=float, default=10.0)
     dm.add_argument("--seed", type=int, default=0)
     dm.set_defaults(fn=cmd_demo)
+    from .own_plant import add_parser as add_scenario_parser
+
+    add_scenario_parser(sub)
     args = ap.parse_args(argv)
     if getattr(args, "episodes", 1) < 1:
         ap.error("--episodes must be >= 1")

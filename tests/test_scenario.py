@@ -9,6 +9,8 @@ import math
 import numpy as np
 import pytest
 from conftest import SCENARIOS
+from hypothesis import given
+from hypothesis import strategies as st
 
 from wncs import scenario as scn
 from wncs.scenario import ScenarioError
@@ -383,3 +385,231 @@ def test_derived_tables_belong_to_one_scenario_object():
     other = dataclasses.replace(sc, A=sc.A * 1.0001)
     assert other.content_hash() != h
     assert dataclasses.replace(sc).content_hash() == h
+
+
+# --------------------------------------------------------------------------- large K
+
+
+def modal_controllable(A, B):
+    """Modal test for A with distinct eigenvalues: every left eigenvector (row of X⁻¹,
+    A = X Λ X⁻¹) has a non-zero product with B."""
+    lam, X = np.linalg.eig(A)
+    gaps = np.abs(lam[:, None] - lam[None, :])[~np.eye(len(lam), dtype=bool)]
+    assert gaps.min() > 1e-9  # distinct, so the test applies
+    Wl = np.linalg.inv(X)
+    reach = np.linalg.norm(Wl @ B, axis=1) / np.linalg.norm(Wl, axis=1)
+    return bool(reach.min() > 1e-10 * max(1.0, np.linalg.norm(B, 2)))
+
+
+def _eigvec_cond(A):
+    """Condition number of A's eigenvector matrix with unit columns: at most √K times the
+    smallest over column scalings (van der Sluis), hence ≤ √K · cond(T) for A = T Λ T⁻¹."""
+    _, X = np.linalg.eig(A)
+    return np.linalg.cond(X / np.linalg.norm(X, axis=0))
+
+
+@pytest.mark.parametrize("dims", [(30, 30, 30, 3), (50, 50, 50, 3), (100, 100, 100, 2),
+                                  (50, 5, 5, 3), (100, 3, 2, 3)])
+def test_large_k_within_documented_draws(monkeypatch, dims):
+    """K beyond the rejection draw's reach: at most MAX_DRAWS (A, B, C) draws, counted by
+    the controllability tests the draw runs (one or two per draw), never by time."""
+    K, M, N, L = dims
+    calls = []
+    real = scn.controllable
+
+    def counting(A, B, tol=scn.RANK_TOL):
+        calls.append(A.shape)
+        return real(A, B, tol)
+
+    monkeypatch.setattr(scn, "controllable", counting)
+    sc = scn.generate(K, M, N, L, seed=K + M, bad_bias=1.5, stay_lo=0.5, stay_hi=0.9)
+    draws = sc.recipe["draws"]
+    assert sc.recipe["method"] == "orthogonal"
+    assert 1 <= draws <= scn.MAX_DRAWS
+    assert draws <= len(calls) <= 2 * draws
+    assert (sc.K, sc.M, sc.N, sc.L) == (K, M, N, L)
+    lam = np.linalg.eigvals(sc.A)
+    assert np.all(np.abs(lam.imag) < 1e-8)
+    assert np.all((lam.real > 1.0) & (lam.real < 1.1)), (lam.real.min(), lam.real.max())
+    assert _eigvec_cond(sc.A) <= np.sqrt(K) * sc.recipe["max_cond"]
+    off = sc.A[~np.eye(K, dtype=bool)]
+    assert np.all(np.abs(off) > 1e-12)  # dense coupling
+    # independent references: the modal test, and B (C) alone where it spans the state
+    assert modal_controllable(sc.A, sc.B) and modal_controllable(sc.A.T, sc.C.T)
+    if N >= K:
+        assert np.linalg.matrix_rank(sc.B) == K
+    if M >= K:
+        assert np.linalg.matrix_rank(sc.C) == K
+    # the file validates, declared eigenvalue range included
+    assert scn.from_dict(sc.to_dict()).content_hash() == sc.content_hash()
+
+
+def test_large_k_same_seed_same_file(tmp_path):
+    paths = []
+    for i, seed in enumerate((3, 3, 4)):
+        p = tmp_path / f"s{i}.json"
+        scn.save(scn.generate(40, 6, 5, 4, seed=seed, bad_bias=1.5), p)
+        paths.append(p)
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+    assert paths[0].read_bytes() != paths[2].read_bytes()
+
+
+def test_method_chosen_by_k_and_recorded():
+    small = scn.generate(8, 4, 4, 3, seed=2)
+    assert "method" not in small.recipe and "draws" not in small.recipe  # the shipped recipe
+    assert small.to_dict() == scn.generate(8, 4, 4, 3, seed=2, method="rejection").to_dict()
+    big = scn.generate(scn.REJECTION_MAX_K + 1, 4, 4, 3, seed=2)
+    assert big.recipe["method"] == "orthogonal"
+    forced = scn.generate(8, 4, 4, 3, seed=2, method="orthogonal")
+    assert forced.recipe["method"] == "orthogonal" and not np.array_equal(forced.A, small.A)
+    check_structure(forced)
+    with pytest.raises(ValueError, match="method"):
+        scn.generate(3, 3, 2, 3, seed=0, method="qr")
+
+
+def test_rejection_draw_gives_up(monkeypatch):
+    monkeypatch.setattr(scn, "REJECTION_MAX_T_DRAWS", 50)
+    with pytest.raises(ValueError, match="orthogonal"):
+        scn.generate(30, 3, 3, 3, seed=0, method="rejection")
+
+
+@pytest.mark.parametrize("L,N,M", SHIPPED)
+def test_generate_reproduces_shipped_files(L, N, M):
+    """The shipped files' recipe (sim/calibrate.py make_scenarios): every field as shipped;
+    A up to the last bits its product T diag(λ) T⁻¹ takes from the BLAS kernel."""
+    shipped = scn.load(SCENARIOS / f"L{L}-N{N}-M{M}.json")
+    sc = scn.generate(N, M, N, L, seed=shipped.seed, bad_bias=1.5, stay_lo=0.5, stay_hi=0.9)
+    a, b = sc.to_dict(), shipped.to_dict()
+    np.testing.assert_allclose(a.pop("A"), b.pop("A"), rtol=0, atol=1e-13)
+    assert a == b
+
+
+# --------------------------------------------------------------------------- controllability
+
+
+def test_staircase_known_answers():
+    dt = 0.01
+    A = np.array([[1.0, dt], [0.0, 1.0]])  # double integrator: a 2×2 Jordan block at 1
+    assert scn.controllable(A, np.array([[dt * dt / 2], [dt]]))
+    assert scn.controllable(A.T, np.array([[1.0], [0.0]]))  # position observed
+    part = scn.uncontrollable_part(A, np.array([[1.0], [0.0]]))  # pushes position only
+    np.testing.assert_allclose(part, [[1.0]])
+    # the same, seen through a random similarity: Kalman and PBH by eigenvalues blur here
+    rng = np.random.default_rng(0)
+    T = rng.standard_normal((2, 2))
+    part = scn.uncontrollable_part(T @ A @ np.linalg.inv(T), T @ np.array([[1.0], [0.0]]))
+    assert part.shape == (1, 1) and abs(part[0, 0] - 1.0) < 1e-8
+    # repeated eigenvalue: two inputs cannot reach a 3-dimensional eigenspace
+    part = scn.uncontrollable_part(1.05 * np.eye(3), np.eye(3)[:, :2])
+    np.testing.assert_allclose(part, [[1.05]])
+    assert scn.controllable(1.05 * np.eye(3), np.eye(3))
+
+
+@given(st.integers(1, 4), st.integers(1, 3), st.integers(1, 2), st.integers(0, 2**31 - 1))
+def test_staircase_finds_the_hidden_modes(k1, k2, n, seed):
+    """A = Qᵀ [[A11, A12], [0, A22]] Q, B = Qᵀ [B1; 0]: the modes B cannot reach are those
+    of A22, whatever orthogonal Q hides the structure."""
+    rng = np.random.default_rng(seed)
+    A11 = rng.standard_normal((k1, k1))
+    A22 = np.diag(rng.uniform(-1.5, 1.5, size=k2))
+    A12 = rng.standard_normal((k1, k2))
+    B1 = rng.standard_normal((k1, n))
+    if not pbh_controllable(A11, B1):
+        return
+    Qm, _ = np.linalg.qr(rng.standard_normal((k1 + k2, k1 + k2)))
+    A = Qm.T @ np.block([[A11, A12], [np.zeros((k2, k1)), A22]]) @ Qm
+    B = Qm.T @ np.vstack([B1, np.zeros((k2, n))])
+    part = scn.uncontrollable_part(A, B)
+    assert part.shape == (k2, k2)
+    np.testing.assert_allclose(np.sort(np.linalg.eigvals(part).real), np.sort(np.diag(A22)),
+                               atol=1e-8)
+    assert not scn.controllable(A, B)
+    assert scn.controllable(A, np.hstack([B, Qm.T @ rng.standard_normal((k1 + k2, k2))]))
+
+
+# --------------------------------------------------------------------------- a user's plant
+
+
+def _plant(K=4, M=3, N=2, seed=0):
+    rng = np.random.default_rng(seed)
+    A = np.eye(K) + 0.05 * rng.standard_normal((K, K))
+    return {"A": A, "B": rng.standard_normal((K, N)), "C": rng.standard_normal((M, K)),
+            "W": 0.1 * np.eye(K), "V": 0.01 * np.eye(M)}
+
+
+def test_from_plant_builds_a_valid_scenario():
+    p = _plant()
+    sc = scn.from_plant(**p, L=3, seed=5, name="mine", bad_bias=1.5)
+    assert (sc.K, sc.M, sc.N, sc.L, sc.name, sc.seed) == (4, 3, 2, 3, "mine", 5)
+    for key in ("A", "B", "C", "W", "V"):
+        np.testing.assert_array_equal(getattr(sc, key), p[key])
+    np.testing.assert_array_equal(sc.Q, np.eye(4))
+    np.testing.assert_array_equal(sc.R, np.eye(2))
+    assert "eig_range" not in sc.recipe  # a user's A may have any eigenvalues
+    assert sc.recipe["bad_bias"] == 1.5
+    back = scn.from_dict(sc.to_dict())
+    assert back.content_hash() == sc.content_hash()
+    T = sc.transitions
+    assert T.shape == (5, 3, 10, 10)
+    np.testing.assert_allclose(T.sum(axis=-1), 1.0, atol=1e-12)
+    # the channels are drawn as generate draws them after the plant: same chains, same seed
+    again = scn.from_plant(**p, L=3, seed=5, name="mine", bad_bias=1.5)
+    np.testing.assert_array_equal(again.transitions, T)
+    Q, R = 2.0 * np.eye(4), np.diag([1.0, 3.0])
+    sc2 = scn.from_plant(**p, Q=Q, R=R, L=3, seed=5)
+    np.testing.assert_array_equal(sc2.Q, Q)
+    np.testing.assert_array_equal(sc2.R, R)
+
+
+def _spoil_plant(key, value):
+    p = _plant()
+    p[key] = value(p) if callable(value) else value
+    with pytest.raises(ScenarioError) as ei:
+        scn.from_plant(**p, L=3, seed=0)
+    assert ei.value.field == key, str(ei.value)
+    return str(ei.value)
+
+
+@pytest.mark.parametrize("key,value,words", [
+    ("A", lambda p: p["A"][:, :3], "square"),
+    ("A", lambda p: p["A"][0], "2-D"),
+    ("B", lambda p: p["B"][:3], "(4, ?)"),
+    ("C", lambda p: p["C"][:, :2], "(?, 4)"),
+    ("W", np.eye(3), "(4, 4)"),
+    ("V", np.eye(4), "(3, 3)"),
+    ("W", lambda p: p["W"] - np.eye(4), "positive semi-definite"),
+    ("V", lambda p: 0 * p["V"], "positive definite"),
+    ("W", lambda p: p["W"] + np.triu(np.ones((4, 4)), 1), "symmetric"),
+    ("B", "text", "numeric"),
+])
+def test_from_plant_refuses_with_the_field(key, value, words):
+    assert words in _spoil_plant(key, value)
+
+
+@pytest.mark.parametrize("key", ["A", "B", "C", "W", "V"])
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_from_plant_refuses_non_finite(key, bad):
+    p = _plant()
+    p[key] = p[key].copy()
+    p[key][1, 0] = bad
+    with pytest.raises(ScenarioError) as ei:
+        scn.from_plant(**p, L=3, seed=0)
+    assert ei.value.field == key and "[1, 0]" in str(ei.value)
+
+
+def test_from_plant_refuses_uncontrollable_and_unobservable():
+    A = np.diag([1.01, 1.02, 1.03])
+    W, V = np.eye(3), np.eye(1)
+    with pytest.raises(ScenarioError) as ei:
+        scn.from_plant(A, np.array([[1.0], [1.0], [0.0]]), np.ones((1, 3)), W, V, L=2, seed=0)
+    assert ei.value.field == "B" and "1.03" in str(ei.value) and "column" in str(ei.value)
+    with pytest.raises(ScenarioError) as ei:
+        scn.from_plant(A, np.ones((3, 1)), np.array([[1.0, 0.0, 1.0]]), W, V, L=2, seed=0)
+    assert ei.value.field == "C" and "1.02" in str(ei.value) and "row" in str(ei.value)
+
+
+@pytest.mark.parametrize("L", [0, 6, 2.5, True])
+def test_from_plant_refuses_channel_count(L):
+    with pytest.raises(ScenarioError) as ei:
+        scn.from_plant(**_plant(), L=L, seed=0)
+    assert ei.value.field == "L"

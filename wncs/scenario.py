@@ -325,13 +325,122 @@ def save(scenario: Scenario, path) -> None:
 
 # --------------------------------------------------------------------------- generation
 
+#: ``method=None`` draws T by rejection (the historical draw, the shipped files) up to this
+#: K, the largest shipped one (cond(T) ≤ 10 accepts about one Gaussian T in 10⁴ there and
+#: fewer than one in 10⁵ at K = 25), and as an orthogonal matrix times a bounded scaling
+#: beyond.
+REJECTION_MAX_K = 20
+#: The rejection draw gives up after this many T draws.
+REJECTION_MAX_T_DRAWS = 1_000_000
+#: The orthogonal draw gives up after this many (A, B, C) draws; each is controllable and
+#: observable with probability 1, so a redraw only follows a numerically degenerate B or C.
+MAX_DRAWS = 20
+#: Rank tolerance of the controllability test, relative to max(1, ‖[A B]‖₂).
+RANK_TOL = 1e-10
+METHODS = ("rejection", "orthogonal")
+
 
 def _controllable(A, B):
+    """Kalman rank test, as the rejection draw has always used it."""
     K = A.shape[0]
     blocks = [B]
     for _ in range(K - 1):
         blocks.append(A @ blocks[-1])
     return np.linalg.matrix_rank(np.hstack(blocks)) == K
+
+
+def uncontrollable_part(A, B, tol: float = RANK_TOL) -> np.ndarray:
+    """The uncontrollable part of (A, B): an (n, n) matrix whose eigenvalues are the modes
+    of A that B cannot reach; n = 0 when (A, B) is controllable.
+
+    Controllability staircase (orthogonal reduction to block-Hessenberg form): B's range
+    is rotated onto the first coordinates, the coupling of the rest to them is the next
+    input, and so on until the input block is (numerically) zero or the states run out.
+    Orthogonal steps keep it backward stable for large K and clustered or repeated
+    eigenvalues, where the Kalman matrix [B, AB, …, A^{K−1}B] loses rank numerically.
+    A singular value counts when it exceeds ``tol`` · max(1, ‖[A B]‖₂). For
+    observability of (A, C) pass (Aᵀ, Cᵀ).
+    """
+    A = np.asarray(A, dtype=np.float64)
+    Bk = np.asarray(B, dtype=np.float64)
+    thresh = tol * max(1.0, float(np.linalg.norm(np.hstack([A, Bk]), 2)))
+    Ak = A
+    while Ak.shape[0] > 0:
+        U, sv, _ = np.linalg.svd(Bk, full_matrices=True)
+        r = int(np.sum(sv > thresh))
+        if r == 0:
+            break
+        At = U.T @ Ak @ U
+        Ak, Bk = At[r:, r:], At[r:, :r]
+    return Ak
+
+
+def controllable(A, B, tol: float = RANK_TOL) -> bool:
+    """(A, B) controllable (:func:`uncontrollable_part` is empty)."""
+    return uncontrollable_part(A, B, tol).shape[0] == 0
+
+
+def _haar(rng, K):
+    """A random orthogonal K×K matrix, uniform (Haar) on O(K)."""
+    Qm, Rm = np.linalg.qr(rng.standard_normal((K, K)))
+    return Qm * np.where(np.diag(Rm) < 0, -1.0, 1.0)
+
+
+def _plant_rejection(rng, K, M, N, lo, hi, max_cond):
+    """The historical draw: T standard normal redrawn until cond(T) ≤ max_cond."""
+    draws = 0
+    t_draws = 0
+    while True:
+        draws += 1
+        lam = rng.uniform(lo, hi, size=K)
+        while True:
+            t_draws += 1
+            if t_draws > REJECTION_MAX_T_DRAWS:
+                raise ValueError(
+                    f"no T with cond(T) <= {max_cond} in {REJECTION_MAX_T_DRAWS} draws at "
+                    f"K = {K}: use method='orthogonal' (the default beyond K = "
+                    f"{REJECTION_MAX_K})")
+            T = rng.standard_normal((K, K))
+            if np.linalg.cond(T) <= max_cond:
+                break
+        A = T @ np.diag(lam) @ np.linalg.inv(T)
+        B = rng.standard_normal((K, N))
+        C = rng.standard_normal((M, K))
+        if _controllable(A, B) and _controllable(A.T, C.T):
+            return A, B, C, draws
+
+
+def _plant_orthogonal(rng, K, M, N, lo, hi, max_cond, max_draws):
+    """T = U diag(s) Vᵀ, U and V Haar-orthogonal, s log-uniform in [1, max_cond]: the
+    condition number of T is max(s)/min(s) ≤ max_cond by construction and T⁻¹ is exact."""
+    for draws in range(1, max_draws + 1):
+        lam = rng.uniform(lo, hi, size=K)
+        U, Vt = _haar(rng, K), _haar(rng, K).T
+        s = np.exp(rng.uniform(0.0, np.log(max_cond), size=K))
+        T = (U * s) @ Vt
+        T_inv = (Vt.T / s) @ U.T
+        A = (T * lam) @ T_inv
+        B = rng.standard_normal((K, N))
+        C = rng.standard_normal((M, K))
+        if controllable(A, B) and controllable(A.T, C.T):
+            return A, B, C, draws
+    raise ValueError(f"no controllable and observable draw in {max_draws} draws "
+                     f"(K = {K}, M = {M}, N = {N})")
+
+
+def _chains(rng, D, L, bad_bias, stay_lo, stay_hi):
+    H = len(DEFAULT_GAINS)
+    stays = rng.uniform(stay_lo, stay_hi, size=(D, L))
+    trans = np.empty((D, L, H, H))
+    for d in range(D):
+        for l in range(L):
+            trans[d, l] = birth_death_matrix(stays[d, l], bad_bias, H)
+    return trans
+
+
+_CHANNELS = ("birth-death chain per (device, channel); stay ~ U(stay_lo, stay_hi); "
+             "a move goes down w.p. r/(1+r), up w.p. 1/(1+r), r = bad_bias; "
+             "a move past either end stays put")
 
 
 def generate(
@@ -347,6 +456,8 @@ def generate(
     eig_range: tuple[float, float] = (1.0, 1.1),
     name: str | None = None,
     max_cond: float = 10.0,
+    method: str | None = None,
+    max_draws: int = MAX_DRAWS,
 ) -> Scenario:
     """Draw a random scenario (SPEC §2), reproducible from ``seed``.
 
@@ -355,39 +466,49 @@ def generate(
     normal; redrawn until (A, B) is controllable and (A, C) observable. Each
     (device, channel) pair gets a birth–death chain with its stay probability
     uniform in [stay_lo, stay_hi] and down/up bias ``bad_bias``.
+
+    ``method`` picks how T is drawn (None: ``"rejection"`` for K ≤
+    :data:`REJECTION_MAX_K`, else ``"orthogonal"``):
+
+    - ``"rejection"``: T standard normal, redrawn until cond(T) ≤ ``max_cond``
+      (Kalman rank tests). The shipped files were drawn so; it stops terminating in
+      practice at K of about 25.
+    - ``"orthogonal"``: T = U diag(s) Vᵀ with U, V Haar-orthogonal and s log-uniform in
+      [1, max_cond], so cond(T) ≤ max_cond holds by construction; staircase rank tests;
+      at most ``max_draws`` (A, B, C) draws, recorded in the recipe as ``draws``.
     """
+    if method is None:
+        method = "rejection" if K <= REJECTION_MAX_K else "orthogonal"
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     rng = np.random.default_rng(seed)
     lo, hi = eig_range
-    while True:
-        lam = rng.uniform(lo, hi, size=K)
-        while True:
-            T = rng.standard_normal((K, K))
-            if np.linalg.cond(T) <= max_cond:
-                break
-        A = T @ np.diag(lam) @ np.linalg.inv(T)
-        B = rng.standard_normal((K, N))
-        C = rng.standard_normal((M, K))
-        if _controllable(A, B) and _controllable(A.T, C.T):
-            break
-    H = len(DEFAULT_GAINS)
-    stays = rng.uniform(stay_lo, stay_hi, size=(M + N, L))
-    trans = np.empty((M + N, L, H, H))
-    for d in range(M + N):
-        for l in range(L):
-            trans[d, l] = birth_death_matrix(stays[d, l], bad_bias, H)
-    recipe = {
-        "A": "T diag(lambda) T^-1, lambda ~ U(eig_range), T ~ N(0,1) with cond(T) <= max_cond",
+    if method == "rejection":
+        A, B, C, draws = _plant_rejection(rng, K, M, N, lo, hi, max_cond)
+        recipe = {
+            "A": "T diag(lambda) T^-1, lambda ~ U(eig_range), T ~ N(0,1) with cond(T) <= "
+                 "max_cond",
+        }
+    else:
+        A, B, C, draws = _plant_orthogonal(rng, K, M, N, lo, hi, max_cond, max_draws)
+        recipe = {
+            "A": "T diag(lambda) T^-1, lambda ~ U(eig_range), T = U diag(s) V^T with U, V "
+                 "Haar-orthogonal and log s ~ U(0, log max_cond), so cond(T) <= max_cond",
+            "method": "orthogonal",
+        }
+    trans = _chains(rng, M + N, L, bad_bias, stay_lo, stay_hi)
+    recipe.update({
         "B": "N(0,1)",
         "C": "N(0,1)",
         "eig_range": [lo, hi],
         "max_cond": max_cond,
-        "channels": "birth-death chain per (device, channel); stay ~ U(stay_lo, stay_hi); "
-        "a move goes down w.p. r/(1+r), up w.p. 1/(1+r), r = bad_bias; "
-        "a move past either end stays put",
+        "channels": _CHANNELS,
         "bad_bias": bad_bias,
         "stay_lo": stay_lo,
         "stay_hi": stay_hi,
-    }
+    })
+    if method == "orthogonal":
+        recipe["draws"] = draws
     eye = np.eye
     return Scenario(
         name=name or f"L{L}-N{N}-M{M}",
@@ -400,3 +521,117 @@ def generate(
         transitions=trans,
     )
 
+
+# --------------------------------------------------------------------------- a user's plant
+
+PLANT_FIELDS = ("A", "B", "C", "W", "V", "Q", "R")
+PLANT_REQUIRED = ("A", "B", "C", "W", "V")
+
+
+def _matrix(key, value, shape, what):
+    """A finite float64 matrix of the expected shape, or a ScenarioError that says which."""
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ScenarioError(key, f"must be a numeric matrix ({what})") from None
+    if a.ndim != 2:
+        raise ScenarioError(key, f"must be a matrix (2-D), got {a.ndim} dimension(s) ({what})")
+    want = tuple(shape)
+    if any(w is not None and g != w for g, w in zip(a.shape, want, strict=True)):
+        sw = "(" + ", ".join("?" if w is None else str(w) for w in want) + ")"
+        raise ScenarioError(key, f"has shape {a.shape}, expected {sw}: {what}")
+    bad = np.argwhere(~np.isfinite(a))
+    if bad.size:
+        raise ScenarioError(key, f"contains a non-finite number (NaN or inf) at "
+                                 f"[{bad[0][0]}, {bad[0][1]}]")
+    return a
+
+
+def _covariance(key, a, strict, what):
+    if not np.allclose(a, a.T, atol=1e-9):
+        raise ScenarioError(key, f"must be symmetric ({what})")
+    ev = np.linalg.eigvalsh(a)
+    if (strict and ev.min() <= 0) or ev.min() < -1e-9:
+        kind = "positive definite" if strict else "positive semi-definite"
+        raise ScenarioError(key, f"must be {kind} ({what}); its smallest eigenvalue is "
+                                 f"{ev.min():.3g}")
+
+
+def _mode(lam: complex) -> str:
+    return f"{lam.real:.6g}" if abs(lam.imag) < 1e-12 else f"{lam.real:.6g}{lam.imag:+.6g}j"
+
+
+def from_plant(
+    A, B, C, W, V, *,
+    L: int,
+    seed: int,
+    Q=None,
+    R=None,
+    name: str = "plant",
+    bad_bias: float = 1.0,
+    stay_lo: float = 0.5,
+    stay_hi: float = 0.9,
+) -> Scenario:
+    """A scenario for a given plant (A, B, C, W, V; Q, R identity unless given) with the
+    channel chains of :func:`generate` drawn from ``seed`` for L channels.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the matrix at fault and what it should be: shape, a non-finite entry, a
+        covariance that is not symmetric PSD (V, R: positive definite), (A, B) not
+        controllable (field ``B``) or (A, C) not observable (field ``C``).
+    """
+    A = _matrix("A", A, (None, None), "the K×K state matrix")
+    K = A.shape[0]
+    if A.shape != (K, K) or K < 1:
+        raise ScenarioError("A", f"has shape {A.shape}, expected a square K×K matrix (K states)")
+    B = _matrix("B", B, (K, None), f"one row per state (K = {K} from A), one column per "
+                                   "actuator")
+    C = _matrix("C", C, (None, K), f"one row per sensor, one column per state (K = {K} from "
+                                   "A)")
+    N, M = B.shape[1], C.shape[0]
+    if N < 1:
+        raise ScenarioError("B", "has no column: the plant needs at least one actuator")
+    if M < 1:
+        raise ScenarioError("C", "has no row: the plant needs at least one sensor")
+    given = ", Q, R" if Q is not None and R is not None else (
+        ", Q" if Q is not None else ", R" if R is not None else "")
+    W = _matrix("W", W, (K, K), f"process noise covariance, K×K = {K}×{K}")
+    V = _matrix("V", V, (M, M), f"measurement noise covariance, M×M = {M}×{M}")
+    Q = np.eye(K) if Q is None else _matrix("Q", Q, (K, K), f"state cost, K×K = {K}×{K}")
+    R = np.eye(N) if R is None else _matrix("R", R, (N, N), f"control cost, N×N = {N}×{N}")
+    _covariance("W", W, False, "process noise covariance")
+    _covariance("V", V, True, "measurement noise covariance")
+    _covariance("Q", Q, False, "state cost")
+    _covariance("R", R, True, "control cost")
+    if isinstance(L, bool) or not isinstance(L, int | np.integer) or L < 1:
+        raise ScenarioError("L", f"must be an integer >= 1, got {L!r}")
+    if L > M + N:
+        raise ScenarioError("L", f"{L} channels exceed the M+N = {M + N} devices")
+    for field_name, part, what, fix in (
+        ("B", uncontrollable_part(A, B), "controllable: no actuator reaches",
+         "give B a column that drives it"),
+        ("C", uncontrollable_part(A.T, C.T), "observable: no sensor sees",
+         "give C a row that measures it"),
+    ):
+        if part.shape[0]:
+            pair = f"(A, {field_name})"
+            modes = ", ".join(_mode(lam) for lam in np.sort_complex(np.linalg.eigvals(part)))
+            raise ScenarioError(
+                field_name, f"{pair} is not {what} the mode(s) of A at λ = {modes}; {fix}, "
+                            "or remove the mode from the model")
+    rng = np.random.default_rng(seed)
+    trans = _chains(rng, M + N, int(L), bad_bias, stay_lo, stay_hi)
+    recipe = {
+        "plant": f"given A, B, C, W, V{given}; Q, R identity unless given",
+        "channels": _CHANNELS,
+        "bad_bias": bad_bias,
+        "stay_lo": stay_lo,
+        "stay_hi": stay_hi,
+    }
+    return Scenario(
+        name=name, seed=seed, recipe=recipe, K=K, M=M, N=N, L=int(L),
+        A=A, B=B, C=C, W=W, V=V, Q=Q, R=R,
+        gains=np.asarray(DEFAULT_GAINS), transitions=trans,
+    )
