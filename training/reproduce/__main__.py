@@ -1,0 +1,7 @@
+"""``python -m training.reproduce``."""
+
+import sys
+
+from . import main
+
+sys.exit(main())
