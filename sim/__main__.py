@@ -370,6 +370,9 @@ def main(argv=None) -> int:
     from .own_plant import add_parser as add_scenario_parser
 
     add_scenario_parser(sub)
+    from .soak import add_parser as add_soak_parser
+
+    add_soak_parser(sub)
     args = ap.parse_args(argv)
     if getattr(args, "episodes", 1) < 1:
         ap.error("--episodes must be >= 1")

@@ -1,0 +1,115 @@
+"""Chaos under paced load (slow): the service killed with SIGKILL and restarted from its state
+directory, the devices' zenoh router killed and restarted; and a short soak.
+
+The runs are :mod:`sim.soak`'s; these tests judge their figures. Waits are bounded for
+liveness only (far beyond the time they take); nothing here asserts a speed.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from sim.paths import default_scenario_path
+from sim.soak import kill_restart, relay_restart
+from wncs.scenario import load
+
+pytestmark = pytest.mark.slow
+
+EVERY = 10  # the service persists every S slots
+
+
+@pytest.fixture(scope="module")
+def sc():
+    return load(default_scenario_path())
+
+
+def _no_server_errors(totals):
+    assert not any(s.startswith("5") for s in totals["non_2xx"]), totals["non_2xx"]
+
+
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_kill_9_restart_resumes_every_plant_at_its_slot(sc, tmp_path, transport):
+    res = kill_restart(transport, sc, tmp_path, plants=3, every=EVERY, log=print)
+    print(json.dumps({p: {k: v for k, v in r.items() if k != "answered"}
+                      for p, r in res["plants"].items()}, indent=1),
+          f"down {res['down_s']:.2f} s")
+    for p, r in res["plants"].items():
+        answered, restored = r["answered"], r["restored"]
+        assert len(answered) > EVERY, (p, r)
+        # at most S slots lost: the state on disk is at least the slot of the (S+1)-th last
+        # answered step (the service may have stepped one more than was answered); slots
+        # that were lost before the kill (gaps: no request, so no step) do not count
+        assert answered[-1 - EVERY] <= restored <= r["last_sent"], (p, restored, answered[-12:])
+        assert sum(1 for s in answered if s > restored) <= EVERY, (p, restored, answered[-12:])
+        # the new process continues from that slot: its first reply counts the gap from it
+        first = r["first_after"]
+        assert first["slot"] > r["last_sent"], (p, first)
+        assert first["slot"] - 1 - first["missed_slots"] == restored, (p, first, restored)
+        # and keeps stepping: no plant wedged, no request refused after the restart
+        assert r["answered_after"] >= 100, (p, r)
+        assert r["non_2xx_after"] == [], (p, r["non_2xx_after"])
+    _no_server_errors(res["totals"])
+    assert res["log_errors"] == [], res["log_errors"][:5]
+
+
+def test_zenoh_relay_restart_resumes_traffic_and_no_plant_wedges(sc, tmp_path):
+    res = relay_restart(sc, tmp_path, plants=3, down_slots=100, log=print)
+    print(json.dumps(res["plants"], indent=1), f"relay down {res['down_s']:.2f} s")
+    for p, r in res["plants"].items():
+        # every plant steps again once the relay is back, and keeps stepping
+        assert r["answered_after"] >= 100, (p, r)
+        # the outage cost slots (the relay was down for 100 of them), counted per plant
+        assert r["lost"] >= 1, (p, r)
+        assert not any("reply does not fit" in f for _, f in r["failures"]), (p, r)
+    # the service went on serving every plant through it, without an error in its log
+    for p in res["plants"]:
+        assert res["state_slots"][p] is not None, res["state_slots"]
+    assert res["totals"]["non_2xx"] == {} and res["log_errors"] == [], res
+
+
+def _soak_cli(tmp_path, transport):
+    out = tmp_path / f"soak-{transport}.md"
+    p = subprocess.run([sys.executable, "-m", "sim", "soak", "--transport", transport,
+                        "--plants", "2", "--minutes", str(20 / 60), "--slot-ms", "10",
+                        "--workers", "1", "--out", str(out), "--json"],
+                       capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return json.loads(p.stdout), out
+
+
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_short_soak_reports_every_figure_and_nothing_errored(tmp_path, transport):
+    rep, out = _soak_cli(tmp_path, transport)
+    assert rep["transport"] == transport and rep["plants"] == 2
+    # 2 plants × 20 s of 10 ms slots, every one opened
+    assert rep["steps"] == 2 * 2000, rep["steps"]
+    assert rep["errors"] == 0, (rep["non_2xx"], rep["exceptions"], rep["unsent"])
+    assert rep["service_log_errors"] == 0, rep["service_log_excerpt"]
+    assert rep["undeleted"] == 0
+    assert rep["service_step_errors"] in (None, {}), rep["service_step_errors"]
+    # the counts add up: a lost slot is an opened one without a usable reply
+    assert rep["lost_slots"] == rep["steps"] - rep["answered"]
+    assert 0 <= rep["deadline_misses"] <= rep["steps"]
+    assert rep["answered"] > 0.9 * rep["steps"], rep  # a loaded machine may miss a few
+    rss = rep["rss_kb"]
+    assert rss["after_warmup"] > 0 and rss["end"] > 0 and rss["growth_kb"] is not None
+    assert rep["steal_ms"] is not None and rep["service_cpu_s"] > 0
+    fw, lw = rep["first_window"], rep["last_window"]
+    # after a warm-up of a tenth of the run, a quarter of the rest in whole seconds (up to
+    # the last slot: a generator that woke late re-timed its slots, the run took longer)
+    end = lw["to_s"]
+    span = (end - 2) // 4
+    assert end >= 20 and rep["warmup_s"] == 2.0 and (fw["from_s"], fw["to_s"]) == (2, 2 + span)
+    assert lw["from_s"] == end - span and fw["steps"] > 0 and lw["steps"] > 0
+    assert rep["p99_drift_ms"] == pytest.approx(lw["p99_ms"] - fw["p99_ms"])
+    assert len(rep["series"]) >= 20 and sum(w["steps"] for w in rep["series"]) == rep["steps"]
+    # the report: the JSON keeps the command, date and commit; the Markdown renders it
+    doc = json.loads(out.with_suffix(".json").read_text())[transport]
+    assert doc["command"].startswith("python -m sim soak --transport " + transport)
+    assert doc["date"] and "commit" in doc["git"] and doc["steps"] == rep["steps"]
+    text = out.read_text()
+    assert f"## {transport.upper()}: 2 plants" in text and "p99 drift" in text
