@@ -193,6 +193,14 @@ def test_a_new_actor_is_shipped_only_when_it_beats_the_shipped_one(tmp_path, mon
         dst.write_bytes(b"an older actor")
 
 
+def test_the_gca_row_is_the_shipped_preset():
+    from training.config import shipped
+
+    for s in SCALES:
+        r = next(r for r in plan.table3_rows(s) if r.name == "gca")
+        assert r.config(s) == shipped(scenario=f"scenarios/{s}.json", episodes=r.episodes)
+
+
 def test_paired_difference_known_answer_and_a_single_episode():
     import math
 

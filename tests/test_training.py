@@ -405,6 +405,91 @@ def test_auto_teacher_is_the_better_heuristic_on_held_out_train_episodes(tmp_pat
     assert "behaviour cloning keeps step" in log
 
 
+# ---------------------------------------------------------------------- the config and its CLI
+def test_command_line_is_generated_from_the_config_with_its_docstrings():
+    from dataclasses import fields
+
+    from training.config import field_docs
+    from training.train import build_parser, config_from_args, parse_args
+
+    docs = field_docs()
+    names = [f.name for f in fields(TrainConfig)]
+    assert set(docs) == set(names) and all(docs.values())  # every field documented
+    options = {a.dest: a for a in build_parser()._actions}
+    for name in names:
+        a = options[name]
+        assert a.option_strings[0] == "--" + name.replace("_", "-")
+        assert a.help.startswith(docs[name].replace("%", "%%")) and a.default is None
+    argv = ["--out", "x", "--hidden", "32", "16", "--teachers", "voi", "alt_aoi",
+            "--no-cascade", "--bc-log", "--no-layernorm", "--actor-lr", "1e-4", "--n-envs", "3"]
+    cfg = config_from_args(parse_args(argv))
+    assert cfg.hidden == (32, 16) and cfg.teachers == ("voi", "alt_aoi")
+    assert (cfg.cascade, cfg.bc_log, cfg.layernorm) == (False, True, False)
+    assert cfg.actor_lr == 1e-4 and cfg.n_envs == 3
+    with pytest.raises(SystemExit):
+        parse_args(["--out", "x", "--teacher", "oracle"])
+
+
+def test_a_bare_command_trains_the_shipped_actors_recipe():
+    from sim.paths import MODELS
+    from training.config import TEACHERS
+    from training.train import config_from_args, parse_args
+
+    cfg = config_from_args(parse_args(["--scenario", "mine.json", "--out", "x"]))
+    assert cfg == TrainConfig(scenario="mine.json")
+    assert (cfg.voi_feature, cfg.bc_log, cfg.com_prior, cfg.bc_pretrain_steps,
+            cfg.bc_early_stop, cfg.teacher, cfg.teachers) == (True, True, True, 12000, 2000,
+                                                              "auto", TEACHERS)
+    import onnx
+
+    by_command = 0
+    for path in sorted(MODELS.glob("gca-*.onnx")):
+        meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+        stored = json.loads(meta["config"])
+        if stored.get("teachers") != list(TEACHERS):
+            continue  # an actor of an earlier recipe (its config says which)
+        by_command += 1
+        same = ("scenario", "episodes", "threads")
+        assert {k: v for k, v in stored.items() if k not in same} == \
+            {k: v for k, v in cfg.to_dict().items() if k not in same}, path.name
+    assert by_command >= 5
+
+
+def test_presets_name_the_recipes_and_the_baselines_keep_theirs():
+    from training.config import TrainConfig as C
+    from training.config import paper_faithful, shipped
+    from training.train import config_from_args, parse_args
+
+    def cli(*argv):
+        return config_from_args(parse_args([*argv, "--out", "x"]))
+
+    assert cli("--preset", "shipped") == shipped() == C()
+    paper = cli("--preset", "paper")
+    assert paper == paper_faithful()
+    assert (paper.aoi, paper.control_output, paper.bc_episodes, paper.actor_lr, paper.n_envs,
+            paper.batch_size, paper.exploration_noise) == (False, "linear", 0, 1e-3, 16, 64,
+                                                           0.1**0.5)
+    vanilla = cli("--preset", "paper", "--algo", "td3_ctrl")
+    assert (vanilla.layernorm, vanilla.cascade) == (False, False)
+    assert cli("--preset", "paper", "--algo", "td3_ctrl", "--layernorm").layernorm is True
+    imp = cli("--preset", "improved")
+    assert imp == improved() and (imp.teacher, imp.bc_pretrain_steps, imp.com_prior,
+                                  imp.voi_feature) == ("sa_aoi", 8000, False, False)
+    for preset in ("shipped", "improved"):  # the DRL baselines have no warm start
+        b = cli("--preset", preset, "--algo", "td3_prio")
+        assert b == improved(algo="td3_prio")
+        assert (b.bc_episodes, b.bc_pretrain_steps, b.critic_pretrain_steps, b.bc_weight) == \
+            (0, 0, 0, 0.0)
+
+
+def test_a_stored_config_reads_a_field_it_predates_as_it_ran():
+    stored = improved(teacher="voi", voi_feature=True, bc_log=True).to_dict()
+    for k in ("com_prior", "teachers", "bc_early_stop"):  # fields added after such runs
+        del stored[k]
+    cfg = TrainConfig.from_dict(stored)
+    assert (cfg.com_prior, cfg.teachers, cfg.bc_early_stop) == (False, ("sa_aoi", "voi"), 0)
+    assert cfg.teacher == "voi" and cfg.hidden == (300, 200, 100)
+
 
 @pytest.mark.parametrize("algo,kw,name,mapping,shape", [
     ("gca", {}, "gca", "gca", (SC.D, SC.L)),

@@ -1,18 +1,20 @@
 """Train GCA-DRL or a DRL baseline on the batched environment; evaluate; export ONNX.
 
-``python -m training.train --scenario F --algo gca|td3_ctrl|td3_prio|single_td3
---episodes 3000 --seed 0 --out DIR [--preset paper|improved] [--resume] ...``
+``python -m training.train --scenario F --out DIR [--preset shipped|improved|paper]
+[--algo gca|td3_ctrl|td3_prio|single_td3] [--episodes E] [--seed S] [--resume] ...``
 
-The loop, in the textbook order: act (actor + exploration noise → embedding →
-matching → masked commands), step the B plants, store, and after a warm-up do
-``updates_per_step`` TD3 updates per batched step. The improved preset first
-plays ``bc_episodes`` episodes with sa_aoi+sa_lqr, clones it (actor), pretrains
-the critics on its data, and then fine-tunes with TD3 plus a behaviour-cloning
-term; held-out validation episodes pick the exported actor. Writes into DIR:
-``config.json``, ``curve.csv``, ``curve.png``, ``checkpoint.pt`` (every
-``checkpoint_every`` episodes; ``--resume`` continues from it), ``actor.onnx``
-and ``eval.json`` (SPEC §2: 100 episodes, seed 0, EVAL purpose, deterministic,
-with the paired difference to sa_aoi+sa_lqr on the same seeds).
+With no other option this trains the shipped actors' recipe (``--preset shipped``, the
+defaults of ``TrainConfig``); every field of ``TrainConfig`` is an option, its
+docstring the help. The loop, in the textbook order: act (actor + exploration noise →
+embedding → matching → masked commands), step the B plants, store, and after a warm-up
+do ``updates_per_step`` TD3 updates per batched step. GCA-DRL first plays
+``bc_episodes`` episodes with its teacher, clones it (actor), pretrains the critics on
+its data, and then fine-tunes with TD3 plus a behaviour-cloning term; held-out
+validation episodes pick the exported actor. Writes into DIR: ``config.json``,
+``curve.csv``, ``curve.png``, ``train.log``, ``checkpoint.pt`` (every
+``checkpoint_every`` episodes; ``--resume`` continues from it), ``actor.onnx`` and
+``eval.json`` (SPEC §2: 100 episodes, seed 0, EVAL purpose, deterministic, with the
+paired difference to sa_aoi+sa_lqr and to the teacher on the same seeds).
 """
 
 from __future__ import annotations
@@ -25,7 +27,6 @@ import json
 import math
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +40,6 @@ from sim.paths import scenario_path
 from wncs.policies import make_policy
 from wncs.scenario import load
 
-from . import embedding
 from .algorithm import TD3, DivergedError
 from .algos import F32_CLAMP, ActorPolicy, make_algorithm, obs_tensors
 from .algos import f32 as _f32
@@ -52,28 +52,19 @@ from .builder import (
     reward_multiplier,
 )
 from .config import (
-    CONTROL_OUTPUTS,
+    PRESETS,
     TEACHERS,
     VAL_EPISODE0,
     TrainConfig,
-    improved,
-    paper_faithful,
+    add_arguments,
+    from_arguments,
 )
 from .export import export_actor
 from .teachers import choose_teacher, cloning_target, warm_start
 
-__all__ = [
-    "TEACHERS",
-    "ConfigMismatchError",
-    "RunInUseError",
-    "Trainer",
-    "choose_teacher",
-    "config_from_args",
-    "main",
-    "obs_tensors",
-    "parse_args",
-    "warm_start",
-]
+__all__ = ["Trainer", "ConfigMismatchError", "RunInUseError", "build_parser", "parse_args",
+           "config_from_args", "main", "obs_tensors", "choose_teacher", "warm_start",
+           "TEACHERS"]
 
 
 class ConfigMismatchError(ValueError):
@@ -482,83 +473,34 @@ class Trainer:
 
 
 # ---------------------------------------------------------------------- command line
-def parse_args(argv=None):
+def build_parser() -> argparse.ArgumentParser:
+    """The command line: the run's own options, then one option per ``TrainConfig`` field."""
     p = argparse.ArgumentParser(prog="python -m training.train", description=__doc__,
+                                usage="%(prog)s --out DIR [--preset P] [--resume] "
+                                      "[--FIELD VALUE ...]",
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenario", default="scenarios/L5-N5-M5.json")
-    p.add_argument("--algo", default="gca", choices=["gca", "td3_ctrl", "td3_prio", "single_td3"])
-    p.add_argument("--episodes", type=int, default=3000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--preset", choices=["paper", "improved"], default="improved",
-                   help="paper: Table I, paper state, direct control; improved: this project's "
-                        "(AoI state, gain residual, reward scaling, BC warm start)")
-    p.add_argument("--resume", action="store_true")
-    p.add_argument("--layernorm", action=argparse.BooleanOptionalAction, default=None,
-                   help="LayerNorm after every hidden layer (default: on, off for the paper "
-                        "preset's td3_ctrl)")
-    p.add_argument("--no-partial-gradient", action="store_true")
-    p.add_argument("--no-cascade", action="store_true")
-    p.add_argument("--knowledge", choices=list(embedding.KNOWLEDGE))
-    p.add_argument("--aoi", action=argparse.BooleanOptionalAction, default=None)
-    p.add_argument("--control-output", choices=list(CONTROL_OUTPUTS))
-    p.add_argument("--scheduler", help="td3_ctrl's fixed scheduler")
-    p.add_argument("--controller", choices=["td3", "lqr", "modified_lqr"])
-    p.add_argument("--mapping", choices=["round", "thresh", "prio"])
-    p.add_argument("--n-envs", type=int)
-    p.add_argument("--updates-per-step", type=float)
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--bc-episodes", type=int)
-    p.add_argument("--bc-weight", type=float)
-    p.add_argument("--teacher", choices=[*TEACHERS, "auto"],
-                   help="heuristic to warm-start from; auto: the better one on held-out "
-                        "TRAIN-purpose episodes")
-    p.add_argument("--teachers", nargs="+", choices=list(TEACHERS),
-                   help="the heuristics --teacher auto chooses from (default: sa_aoi voi)")
-    p.add_argument("--bc-pretrain-steps", type=int)
-    p.add_argument("--bc-early-stop", type=int,
-                   help="validate every so many cloning steps (and before them); keep the best")
-    p.add_argument("--voi-feature", action=argparse.BooleanOptionalAction, default=None)
-    p.add_argument("--bc-log", action=argparse.BooleanOptionalAction, default=None)
-    p.add_argument("--com-prior", action=argparse.BooleanOptionalAction, default=None,
-                   help="gca: the scheduling branch corrects the teacher's matching weights")
-    p.add_argument("--actor-lr", type=float)
-    p.add_argument("--q-weight", type=float)
-    p.add_argument("--eval-every", type=int)
-    p.add_argument("--checkpoint-every", type=int)
-    p.add_argument("--learning-starts", type=int)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    p.add_argument("--out", required=True, type=Path, metavar="DIR",
+                   help="the run directory")
+    p.add_argument("--preset", choices=list(PRESETS), default="shipped",
+                   help="the recipe the options below change: shipped (the shipped actors', "
+                        "the defaults shown), improved (the same with the earlier warm "
+                        "start: teacher sa_aoi, cloned scheduler, 8,000 cloning steps) or "
+                        "paper (Table I, the paper's state and direct control output). The "
+                        "DRL baselines (--algo other than gca) have no warm start under "
+                        "shipped and improved")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from DIR/checkpoint.pt")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_arguments(p)
+    return p
 
 
-def config_from_args(a) -> TrainConfig:
-    base = improved() if a.preset == "improved" else paper_faithful()
-    if a.preset == "improved" and a.algo != "gca":
-        base = replace(base, bc_episodes=0, bc_pretrain_steps=0, critic_pretrain_steps=0,
-                       bc_weight=0.0)
-    kw = {"scenario": a.scenario, "algo": a.algo, "episodes": a.episodes, "seed": a.seed,
-          "threads": a.threads}
-    if a.layernorm is not None:
-        kw["layernorm"] = a.layernorm
-    if a.no_partial_gradient:
-        kw["partial_gradient"] = False
-    if a.no_cascade:
-        kw["cascade"] = False
-    for name in ("knowledge", "aoi", "control_output", "scheduler", "controller", "mapping",
-                 "n_envs", "updates_per_step", "batch_size", "bc_episodes", "bc_weight",
-                 "teacher", "voi_feature", "bc_log", "com_prior", "actor_lr", "q_weight",
-                 "bc_pretrain_steps", "bc_early_stop",
-                 "eval_every", "checkpoint_every", "learning_starts"):
-        v = getattr(a, name)
-        if v is not None:
-            kw[name] = v
-    if a.teachers:
-        kw["teachers"] = tuple(a.teachers)
-    if a.algo == "td3_ctrl" and a.preset == "paper":
-        kw.setdefault("layernorm", False)
-        kw.setdefault("cascade", False)
-    return replace(base, **kw)
+def parse_args(argv=None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
+
+
+def config_from_args(a: argparse.Namespace) -> TrainConfig:
+    return from_arguments(a, a.preset)
 
 
 def main(argv=None) -> int:

@@ -22,7 +22,9 @@ GCA = (*GCA_V1, "--teachers", "sa_aoi", "voi", "alt_aoi")
 """GCA-DRL as this project trains it (docs/training.md): warm start from the best of three
 heuristics on held-out TRAIN episodes, the scheduling branch a correction of its matching
 weights; with the alt_aoi teacher the control branch commands for the actuator set the
-prior schedules, which the graph computes."""
+prior schedules, which the graph computes. Its config is the ``shipped`` preset's, the
+defaults of ``TrainConfig`` (tests/test_reproduce.py); the command stays spelled out
+because it is the row's identity."""
 GCA_EPISODES = 2000
 GCA_EPISODES_LARGE = 1200
 """Warm-started runs flatten early: at L10-N10-M10 the validation J of the prior-started

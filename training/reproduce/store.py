@@ -13,7 +13,7 @@ from pathlib import Path
 
 from sim.paths import RESULTS
 
-from ..config import TrainConfig
+from ..config import PREDATED
 from .plan import Row
 
 
@@ -60,6 +60,11 @@ def cached(stores: list[dict], scenario: str, row: Row, command: str | None) -> 
 
 
 def same_config(have: dict, want: dict, skip=("threads",)) -> bool:
-    """Equal configurations; a field the stored one predates counts at its default."""
-    default = TrainConfig().to_dict()
-    return all(have.get(k, default.get(k)) == v for k, v in want.items() if k not in skip)
+    """Equal configurations; a field the stored one predates counts at the value runs had
+    before it existed (``training.config.PREDATED``)."""
+    return all(_stored(have.get(k, PREDATED.get(k))) == _stored(v) for k, v in want.items()
+               if k not in skip)
+
+
+def _stored(v):
+    return list(v) if isinstance(v, tuple) else v
