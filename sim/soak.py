@@ -850,7 +850,6 @@ def _render(r: dict) -> list[str]:
     dur = r["minutes"] * 60
 
     def when(a, b):  # a window's bounds, in minutes for a long run, seconds for a short one
-        b = min(b, dur)
         return f"{a / 60:g}–{b / 60:g} min" if dur >= 600 else f"{a:g}–{b:g} s"
     step_err = r["service_step_errors"]
     lines = [
