@@ -2,6 +2,12 @@
 #   docker build -t wncs-edge .                                  (base: python:3.11-slim)
 #   docker build --build-arg BASE_IMAGE=my/python:3.11 -t wncs-edge .
 #   docker run -p 8000:8000 -p 7447:7447 wncs-edge
+# Secured (docs/service.md, Security): secrets mounted read-only at /etc/wncs, e.g.
+#   docker run -p 8000:8000 -p 7447:7447 -v /srv/wncs:/etc/wncs:ro --env-file /srv/wncs.env \
+#     -e WNCS_ZENOH__LISTEN='["tls/0.0.0.0:7447"]' -e WNCS_ZENOH__USERS=/etc/wncs/zenoh-users \
+#     -e WNCS_ZENOH__TLS_CERT=/etc/wncs/tls/service.pem -e WNCS_ZENOH__TLS_KEY=/etc/wncs/tls/service.key \
+#     -e WNCS_ZENOH__ACL=/etc/wncs/zenoh-acl.json5 wncs-edge
+# With an HTTP token set (WNCS_SECURITY__TOKEN) and zenoh left open the service refuses to start.
 # Dependencies come from a wheelhouse in build/wheels/ when it holds wheels (made outside
 # the image, e.g. `pip wheel -w build/wheels ".[service]" "setuptools>=68"`; no index is
 # contacted then), else from the package index (PIP_INDEX_URL overrides it).
@@ -40,11 +46,12 @@ RUN set -eu; \
     getent group wncs >/dev/null || groupadd --system --gid 10001 wncs; \
     getent passwd wncs >/dev/null || useradd --system --uid 10001 --gid 10001 \
         --create-home --home-dir /home/wncs --shell /usr/sbin/nologin wncs; \
-    mkdir -p /app /var/lib/wncs; \
+    mkdir -p /app /var/lib/wncs /etc/wncs; \
     chown 10001:10001 /var/lib/wncs
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /app
-# read-only for the service user: only the state directory is writable
+# read-only for the service user: only the state directory is writable; /etc/wncs is where
+# credentials, certificates and the zenoh ACL are mounted (docker run -v …:/etc/wncs:ro)
 COPY scenarios scenarios
 COPY models models
 ENV PATH=/opt/venv/bin:$PATH \

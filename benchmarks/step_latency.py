@@ -42,7 +42,7 @@ from service.metrics import Metrics  # noqa: E402
 from service.runtime import GCAPolicy, ModelStore  # noqa: E402
 from service.schemas import PlantConfig, StepRequest  # noqa: E402
 from sim.load import cpu_seconds  # noqa: E402
-from sim.transports import zenoh_config  # noqa: E402
+from sim.transports import ZenohAuth, add_zenoh_options, zenoh_config  # noqa: E402
 from wncs import estimator  # noqa: E402
 from wncs.mappings import success_weights  # noqa: E402
 from wncs.matching import assign  # noqa: E402
@@ -272,13 +272,14 @@ def free_port() -> int:
 
 
 def start_service(model_dir: Path, port: int, zenoh_port: int | None = None,
-                  batch: bool = True):
+                  batch: bool = True, auth: ZenohAuth | None = None):
     env = {k: v for k, v in os.environ.items() if not k.startswith("WNCS_")}
     env["WNCS_MODEL__DIR"] = str(model_dir)
     cmd = [sys.executable, "-m", "service", "--port", str(port), "--policy", "gca",
            "--log-level", "warning", "--batch" if batch else "--no-batch"]
     if zenoh_port is not None:
-        cmd += ["--listen", f"tcp/127.0.0.1:{zenoh_port}"]
+        auth = auth or ZenohAuth()
+        cmd += ["--listen", f"{auth.scheme}/127.0.0.1:{zenoh_port}", *auth.service_args()]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
@@ -421,14 +422,16 @@ def concurrent_on(proc, port: int, sc, seconds: float) -> dict:
     return res
 
 
-def zenoh_queryable(port: int, zport: int, n: int, sc) -> dict:
+def zenoh_queryable(port: int, zport: int, n: int, sc, auth: ZenohAuth | None = None) -> dict:
     import zenoh
 
     st, msg = LeanHTTP(port).request(b"PUT", b"/v1/plants/z", b'{"policy": "gca"}')
     if st != 200:
         raise RuntimeError(msg.decode())
 
-    session = zenoh.open(zenoh_config(f"tcp/127.0.0.1:{zport}", mode="peer"))
+    auth = auth or ZenohAuth()
+    session = zenoh.open(zenoh_config(f"{auth.scheme}/127.0.0.1:{zport}", mode="peer",
+                                      auth=auth))
     try:
         for _ in range(100):
             if list(session.get("wncs/none/step", payload=b"{}", timeout=1.0)):
@@ -449,7 +452,8 @@ def zenoh_queryable(port: int, zport: int, n: int, sc) -> dict:
             if s >= 200:
                 lat.append((t1 - t0) / 1e3)
                 inside.append(rep["timing_us"]["total"])  # callback to reply, in the service
-        return {"n": n, "p50": pct(lat, 50), "p99": pct(lat, 99), "max": max(lat),
+        return {"n": n, "secured": auth.service_args() != [], "scheme": auth.scheme,
+                "p50": pct(lat, 50), "p99": pct(lat, 99), "max": max(lat),
                 "service_p50": pct(inside, 50),
                 "outside_p50": pct(np.subtract(lat, inside), 50)}
     finally:
@@ -547,7 +551,9 @@ def report(res: dict) -> str:
             "",
             "\"In the service\" is the reply's `timing_us.total` (from the zenoh callback to "
             "the reply written); \"outside\" the round trip less it (zenoh's threads, the "
-            "hand-over to the event loop, the network both ways).",
+            "hand-over to the event loop, the network both ways)."
+            + (f" Over {z['scheme']}/ with the zenoh security options given (user/password, "
+               "TLS, ACL as set)." if z.get("secured") else ""),
             "",
             "| n | p50 | p99 | max | in the service p50 | outside p50 |",
             "|---|---|---|---|---|---|",
@@ -572,7 +578,9 @@ def main(argv=None) -> int:
     p.add_argument("--note", action="append", default=[], help="a line for the Notes section")
     p.add_argument("--actor", choices=["shipped", "synthetic"], default="shipped",
                    help="the shipped models/gca-<scenario>.onnx, or a random GCA-shaped one")
+    add_zenoh_options(p, service=True)  # (d) over a service secured with these files
     a = p.parse_args(argv)
+    auth = ZenohAuth.from_args(a)
     n = 500 if a.quick else 3000
     res = {
         "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "quick": a.quick,
@@ -597,14 +605,14 @@ def main(argv=None) -> int:
         sc = load(ROOT / "scenarios" / "L5-N5-M5.json")
         port = free_port()
         zport = None if a.skip_zenoh else free_port()
-        proc = start_service(model_dir, port, zport)
+        proc = start_service(model_dir, port, zport, auth=auth)
         try:
             res["http"] = http_sequential(port, n, sc)
             print(res["http"], flush=True)
             res["concurrent"] = concurrent_on(proc, port, sc, 3.0 if a.quick else 8.0)
             print(res["concurrent"], flush=True)
             if zport is not None:
-                res["zenoh"] = zenoh_queryable(port, zport, n, sc)
+                res["zenoh"] = zenoh_queryable(port, zport, n, sc, auth)
                 print(res["zenoh"], flush=True)
         finally:
             proc.terminate()

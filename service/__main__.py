@@ -40,6 +40,22 @@ def parse_args(argv=None) -> dict:
     p.add_argument("--connect", action="append", help="zenoh connect endpoint (repeatable)")
     p.add_argument("--config", type=Path, help="zenoh JSON5 config file")
     p.add_argument("--zenoh-listen", dest="listen", action="append", help="alias of --listen")
+    z = p.add_argument_group("zenoh security (files only: no secret on the command line)")
+    z.add_argument("--zenoh-users", type=Path, metavar="FILE",
+                   help="peers allowed to connect, one 'user:password' a line")
+    z.add_argument("--zenoh-credentials", type=Path, metavar="FILE",
+                   help="this service's own 'user:password', for nodes it connects to")
+    z.add_argument("--zenoh-ca", type=Path, metavar="FILE", help="CA certificate (PEM)")
+    z.add_argument("--zenoh-cert", type=Path, metavar="FILE",
+                   help="this service's TLS certificate (PEM), for tls/ endpoints")
+    z.add_argument("--zenoh-key", type=Path, metavar="FILE", help="its private key (PEM)")
+    z.add_argument("--zenoh-mtls", action=argparse.BooleanOptionalAction, default=None,
+                   help="require peers' certificates signed by --zenoh-ca (mutual TLS)")
+    z.add_argument("--zenoh-acl", type=Path, metavar="FILE",
+                   help="JSON5 file with zenoh's access_control block")
+    z.add_argument("--zenoh-insecure", action="store_true", default=None,
+                   help="start even though zenoh takes unauthenticated peers while the "
+                   "HTTP token is set (a warning is logged)")
     p.add_argument("--log-level")
     a = p.parse_args(argv)
     top = {k: v for k, v in {
@@ -52,7 +68,10 @@ def parse_args(argv=None) -> dict:
         "state": {"dir": a.state_dir, "every": a.state_every},
         "security": {"token": a.token},
         "zenoh": {"enabled": True if (a.zenoh or a.listen or a.connect) else None,
-                  "mode": a.mode, "listen": a.listen, "connect": a.connect, "config": a.config},
+                  "mode": a.mode, "listen": a.listen, "connect": a.connect, "config": a.config,
+                  "users": a.zenoh_users, "credentials": a.zenoh_credentials,
+                  "tls_ca": a.zenoh_ca, "tls_cert": a.zenoh_cert, "tls_key": a.zenoh_key,
+                  "mtls": a.zenoh_mtls, "acl": a.zenoh_acl, "insecure": a.zenoh_insecure},
     }
     for g, vals in groups.items():
         vals = {k: v for k, v in vals.items() if v is not None}
@@ -71,8 +90,10 @@ def settings_from(argv=None) -> Settings:
             data[k] = {**data[k], **v}
         else:
             data[k] = v
-    if data["security"]["token"] is not None and not isinstance(data["security"]["token"], str):
-        data["security"]["token"] = base.security.token.get_secret_value()
+    for k in ("token", "read_token"):
+        v = data["security"][k]
+        if v is not None and not isinstance(v, str):
+            data["security"][k] = getattr(base.security, k).get_secret_value()
     return Settings.model_validate(data)
 
 
@@ -84,6 +105,15 @@ def main(argv=None) -> int:
     settings = settings_from(argv)
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if settings.zenoh.enabled:
+        # the zenoh start check, before anything listens: a refusal is one line, no trace
+        from .zenoh_security import ZenohSecurityError, service_config
+
+        try:
+            service_config(settings)
+        except ZenohSecurityError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     app = create_app()
     app.dependency_overrides[get_settings] = lambda: settings
     # no X-Forwarded-* handling: nothing here reads the client's address, and the

@@ -49,6 +49,36 @@ class ZenohSettings(BaseModel):
     )
     config: Path | None = Field(None, description="A zenoh JSON5 config file applied first.")
     queue_size: int = Field(10_000, ge=1, description="Messages waiting for the slot task.")
+    # security (service.zenoh_security turns these into zenoh's own settings and checks them)
+    users: Path | None = Field(
+        None, description="zenoh user/password authentication: a file of the peers allowed "
+        "to connect, one 'user:password' a line (zenoh's dictionary_file)."
+    )
+    credentials: Path | None = Field(
+        None, description="This service's own 'user:password' (one line), for the zenoh "
+        "nodes it connects to that require user/password authentication."
+    )
+    tls_ca: Path | None = Field(
+        None, description="CA certificate (PEM) that peers' and routers' certificates are "
+        "checked against."
+    )
+    tls_cert: Path | None = Field(
+        None, description="This service's certificate (PEM) for tls/ endpoints (listening, "
+        "and presented when connecting)."
+    )
+    tls_key: Path | None = Field(None, description="The private key (PEM) of tls_cert.")
+    mtls: bool = Field(
+        False, description="Mutual TLS: peers on tls/ endpoints must present a certificate "
+        "signed by tls_ca (its common name is then the ACL subject)."
+    )
+    acl: Path | None = Field(
+        None, description="A JSON5 file with zenoh's 'access_control' block "
+        "(template: deploy/zenoh-acl.json5)."
+    )
+    insecure: bool = Field(
+        False, description="Start even though zenoh accepts peers without authentication "
+        "while the HTTP token is set (a warning is logged)."
+    )
 
 
 class SlotSettings(BaseModel):
@@ -73,6 +103,10 @@ class StateSettings(BaseModel):
 class SecuritySettings(BaseModel):
     token: SecretStr | None = Field(
         None, description="Bearer token required on every mutating endpoint when set."
+    )
+    read_token: SecretStr | None = Field(
+        None, description="Bearer token (or the token above) required on the reads of plant "
+        "state, configuration, model and metrics when set."
     )
     max_body_bytes: int = Field(4 * 1024 * 1024, ge=1024, description="Request size limit.")
 

@@ -111,6 +111,10 @@ class Metrics:
             "wncs_zenoh_dropped_total", "zenoh messages dropped", ["plant", "reason"],
             registry=r,
         )
+        self.zenoh_sessions = Counter(
+            "wncs_zenoh_sessions_total", "zenoh sessions of remote nodes opened and closed "
+            "(only those that passed authentication)", ["event"], registry=r,
+        )
         self.state_writes = Counter(
             "wncs_state_writes_total", "State files written", ["result"], registry=r
         )

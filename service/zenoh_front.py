@@ -15,7 +15,9 @@ which the simulator publishes back to back, cost one wake-up of the loop, not on
 each. The slots that the CSI messages of one drain close are stepped together
 (:func:`service.controller.step_batch`: one actor run for the plants of a model).
 Late, duplicate, malformed and unscheduled messages are dropped and counted,
-never fatal.
+never fatal. Who may connect and what each peer may put, query or subscribe to is
+zenoh's to enforce (user/password, TLS, access control: :mod:`service.zenoh_security`
+builds the config and refuses an open zenoh beside an HTTP token at start).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from .config import ZenohSettings
 from .controller import step_batch
 from .errors import BadInputError, PlantNotFoundError, SlotConflictError
 from .schemas import Measurement, StepRequest
+from .zenoh_security import service_config
 
 log = logging.getLogger("service.zenoh")
 
@@ -58,17 +61,6 @@ class SensorMsg(_Msg):
 
 class AckMsg(_Msg):
     slot: StrictInt
-
-
-def zenoh_config(s: ZenohSettings) -> zenoh.Config:
-    conf = zenoh.Config.from_file(str(s.config)) if s.config is not None else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(s.mode))
-    if s.listen:
-        conf.insert_json5("listen/endpoints", json.dumps(s.listen))
-    if s.connect:
-        conf.insert_json5("connect/endpoints", json.dumps(s.connect))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(s.multicast_scouting))
-    return conf
 
 
 class _Pending:
@@ -107,14 +99,27 @@ class ZenohFront:
         self._overflow: list[str] = []  # plants of messages refused for a full queue
         self._wake: asyncio.Event | None = None
         self._loop = None
+        self._events = None  # the transport events listener (zenoh_sessions metric)
 
     # ------------------------------------------------------------------ life cycle
     async def start(self):
         self._loop = asyncio.get_running_loop()
         self._wake = asyncio.Event()
-        conf = zenoh_config(self.settings)
+        # the whole settings (the HTTP token too) for the start check, which may refuse
+        conf, warnings = service_config(
+            self.svc.settings.model_copy(update={"zenoh": self.settings}))
+        for w in warnings:
+            log.warning("%s", w)
+        # zenoh's own log (refused handshakes, ACL denials) on stdout when RUST_LOG asks
+        zenoh.try_init_log_from_env()
         self.session = await asyncio.to_thread(zenoh.open, conf)
         s = self.session
+        # what the service sees of who connects: sessions that authenticated and passed
+        # the handshake (refused peers and what the ACL drops stay inside zenoh)
+        sessions = self.svc.metrics.zenoh_sessions
+        self._events = s.info.declare_transport_events_listener(
+            lambda e: sessions.labels(
+                "opened" if e.kind == zenoh.SampleKind.PUT else "closed").inc())
         # One subscriber for all inputs: zenoh runs each subscriber's callback on its
         # own thread, so separate csi / sensor / ack subscribers would lose the order
         # the simulator publishes in (all of slot t−1's packets before slot t's CSI).
@@ -142,6 +147,12 @@ class ZenohFront:
             except Exception:  # already gone with the session
                 pass
         self._decl, self._pub = [], {}
+        if self._events is not None:
+            try:
+                self._events.undeclare()
+            except Exception:  # already gone with the session
+                pass
+            self._events = None
         if self.session is not None:
             await asyncio.to_thread(self.session.close)
             self.session = None

@@ -126,13 +126,14 @@ def cmd_report(args) -> int:
 
 
 def _transport(args, sc):
-    from .transports import HttpTransport, InprocTransport, ZenohTransport
+    from .transports import HttpTransport, InprocTransport, ZenohAuth, ZenohTransport
 
     if args.transport == "http":
         return HttpTransport(args.url, timeout_s=args.timeout_ms / 1e3, token=args.token)
     if args.transport == "zenoh":
         return ZenohTransport(args.connect, create_url=args.url,
-                              lockstep_timeout_s=None if args.pacing else args.timeout_ms / 1e3)
+                              lockstep_timeout_s=None if args.pacing else args.timeout_ms / 1e3,
+                              token=args.token, auth=ZenohAuth.from_args(args))
     return InprocTransport()
 
 
@@ -174,8 +175,13 @@ def cmd_run(args) -> int:
 
 def _run(args, sc, faults, svc) -> int:
     from .harness import Harness, summary
+    from .transports import TransportError
 
-    tr = _transport(args, sc)
+    try:
+        tr = _transport(args, sc)
+    except (ValueError, TransportError) as e:  # zenoh options that cannot work, no session
+        print(f"error: {e}", file=sys.stderr)
+        return 2 if isinstance(e, ValueError) else 1
     h = Harness(sc, tr, n_plants=args.plants, seed=args.seed, slot_ms=args.slot_ms,
                 pacing=args.pacing, faults=faults)
     h.service, h.restart_at = svc, args.restart_at
@@ -234,6 +240,7 @@ def _run(args, sc, faults, svc) -> int:
 
 def cmd_load(args) -> int:
     from .load import ramp
+    from .transports import ZenohAuth
 
     path = str(scenario_path(args.scenario))
     load(path)  # refuse a bad scenario before any traffic
@@ -241,7 +248,8 @@ def cmd_load(args) -> int:
                args.step, args.max_plants, args.workers, args.service_pid, args.token,
                args.budget_s, log=(lambda *_: None) if args.json else print,
                connect=args.connect if args.transport == "zenoh" else None,
-               rerun_stalled=args.rerun_stalled, min_steps=args.min_steps)
+               rerun_stalled=args.rerun_stalled, min_steps=args.min_steps,
+               zenoh_auth=ZenohAuth.from_args(args))
     res.update({"transport": args.transport, "slot_ms": args.slot_ms, "policy": args.policy,
                 "scenario": args.scenario})
     if args.out:
@@ -263,6 +271,9 @@ def argv_of_load(args) -> list[str]:
     out = ["load", f"--transport {args.transport}", f"--url {args.url}"]
     if args.transport == "zenoh":
         out.append(f"--connect {args.connect}")
+        out += [f"--zenoh-{f} {getattr(args, 'zenoh_' + f)}"
+                for f in ("credentials", "ca", "cert", "key", "config")
+                if getattr(args, "zenoh_" + f, None)]
     out += [f"--scenario {args.scenario}", f"--policy {args.policy}", f"--slots {args.slots}",
             f"--min-steps {args.min_steps}", f"--budget-s {args.budget_s:g}",
             f"--slot-ms {args.slot_ms}", f"--start {args.start}", f"--step {args.step}",
@@ -277,11 +288,19 @@ def argv_of_load(args) -> list[str]:
 
 def cmd_demo(args) -> int:
     from .demo import main as demo
+    from .transports import ZenohAuth
 
-    return demo(args.scenario, args.slots, args.slot_ms, args.seed)
+    try:
+        return demo(args.scenario, args.slots, args.slot_ms, args.seed,
+                    auth=ZenohAuth.from_args(args))
+    except ValueError as e:  # zenoh options that cannot work
+        print(f"error: {e}", file=sys.stderr)
+        return 2
 
 
 def main(argv=None) -> int:
+    from .transports import add_zenoh_options
+
     ap = argparse.ArgumentParser(prog="python -m sim", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     ev = sub.add_parser("evaluate", help="J and its parts for one policy (SPEC §2 metric)")
@@ -334,6 +353,7 @@ def main(argv=None) -> int:
                     help="with --spawn: the service persists state every S slots")
     rn.add_argument("--restart-at", type=int, default=None, metavar="SLOT",
                     help="with --spawn: kill -9 the service before this slot and restart it")
+    add_zenoh_options(rn)
     rn.set_defaults(fn=cmd_run)
     ld = sub.add_parser("load", help="ramp plants until deadline misses pass 0.1 %%")
     ld.add_argument("--transport", choices=["http", "zenoh"], default="http")
@@ -360,12 +380,14 @@ def main(argv=None) -> int:
                     "hypervisor took CPU time (steal) (default: on)")
     ld.add_argument("--json", action="store_true")
     ld.add_argument("--out", default=None, help="write the stages as .md and .json here")
+    add_zenoh_options(ld)
     ld.set_defaults(fn=cmd_load)
     dm = sub.add_parser("demo", help="the service driven live over HTTP and zenoh")
     dm.add_argument("--scenario", default="L5-N5-M5")
     dm.add_argument("--slots", type=int, default=1000)
     dm.add_argument("--slot-ms", type=float, default=10.0)
     dm.add_argument("--seed", type=int, default=0)
+    add_zenoh_options(dm, service=True)
     dm.set_defaults(fn=cmd_demo)
     from .own_plant import add_parser as add_scenario_parser
 

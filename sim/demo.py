@@ -6,6 +6,10 @@ default plant's policy (``gca``: the shipped actor, or its fallback when no
 model is shipped), then ``csi_greedy+lqr`` (the fallback) and ``sa_aoi+sa_lqr`` (the
 strong heuristic) on the same seed for comparison,
 prints J and the latency percentiles, and stops the service.
+
+With the zenoh security options (:class:`sim.transports.ZenohAuth`) the service starts
+secured with the same files (the credentials as its one user, the certificate as its own
+and the client's, the ACL) and listens on tls/ when a certificate is given.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from wncs.scenario import load
 from .harness import Harness, summary
 from .paths import MODELS, scenario_path
 from .service_proc import ServiceProcess, free_port
-from .transports import HttpTransport, ZenohTransport
+from .transports import HttpTransport, ZenohAuth, ZenohTransport
 
 
 def _drive(sc, transport, policy, slots, slot_ms, seed, zenoh=False):
@@ -31,18 +35,22 @@ def _drive(sc, transport, policy, slots, slot_ms, seed, zenoh=False):
 
 
 def main(scenario: str = "L5-N5-M5", slots: int = 1000, slot_ms: float = 10.0,
-         seed: int = 0) -> int:
+         seed: int = 0, auth: ZenohAuth | None = None) -> int:
     sc = load(scenario_path(scenario))
     model = MODELS / f"gca-{sc.name}.onnx"
+    auth = auth or ZenohAuth()
+    secured = auth.service_args()  # raises for options that cannot start a service
     zport = free_port()
-    print(f"starting the service (HTTP and zenoh on loopback); model {model.name}: "
+    endpoint = f"{auth.scheme}/127.0.0.1:{zport}"
+    print(f"starting the service (HTTP and zenoh {endpoint}"
+          f"{', secured by the zenoh options given' if secured else ''}); model {model.name}: "
           f"{'shipped' if model.exists() else 'not shipped, gca falls back to csi_greedy+lqr'}")
     rows = []
-    with ServiceProcess(free_port(), ["--zenoh", "--listen", f"tcp/127.0.0.1:{zport}"]) as svc:
+    with ServiceProcess(free_port(), ["--zenoh", "--listen", endpoint, *secured]) as svc:
         for label, policy, tr, z in (
             ("gca over HTTP", "gca", HttpTransport(svc.url), False),
             ("gca over zenoh", "gca",
-             ZenohTransport(f"tcp/127.0.0.1:{zport}", create_url=svc.url), True),
+             ZenohTransport(endpoint, create_url=svc.url, auth=auth), True),
             ("csi_greedy+lqr over HTTP", "csi_greedy+lqr", HttpTransport(svc.url), False),
             ("sa_aoi+sa_lqr over HTTP", "sa_aoi+sa_lqr", HttpTransport(svc.url), False),
         ):

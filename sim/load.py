@@ -31,6 +31,7 @@ import os
 import resource
 import socket
 import struct
+import sys
 import time
 
 import numpy as np
@@ -363,7 +364,8 @@ def _phase_groups(plant_ids, phases, sc, seed):
     return groups
 
 
-def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0, phases):
+def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0, phases,
+                  token=None, auth=None):
     """Plants of one worker over zenoh: every device on its own key, paced at the slot.
 
     The main thread only wakes to open slots: the transport's callbacks gather the
@@ -373,7 +375,7 @@ def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0,
     from .harness import ReplyError, reply_channels
     from .transports import ZenohTransport
 
-    tr = ZenohTransport(connect, create_url=url)
+    tr = ZenohTransport(connect, create_url=url, token=token, auth=auth)
     for _, pid in plant_ids:
         tr.create(pid, {"scenario": sc.name, "policy": policy, "seed": seed,
                         "slot_ms": slot_ms}, sc.M, sc.N, settle_s=0.0)
@@ -433,15 +435,20 @@ def _prepare(scenario_path, connect) -> None:
 
 def _worker(args):
     (host, port, plant_ids, scenario_path, policy, seed, slots, slot_ms, t0, token,
-     connect, phases) = args
+     connect, phases, zenoh_auth) = args
     from wncs.scenario import load
 
     sc = _SCENARIOS.get(scenario_path) or load(scenario_path)
     gc.freeze()  # what the parent built stays out of the collector's way
     c0 = cpu_seconds()
     if connect:
-        lat, misses, errors = _zenoh_worker(connect, f"http://{host}:{port}", plant_ids, sc,
-                                            policy, seed, slots, slot_ms, t0, phases)
+        try:
+            lat, misses, errors = _zenoh_worker(connect, f"http://{host}:{port}", plant_ids,
+                                                sc, policy, seed, slots, slot_ms, t0, phases,
+                                                token, zenoh_auth)
+        except (OSError, RuntimeError, ValueError) as e:  # no session, or no plants: all missed
+            print(f"load worker: {e}", file=sys.stderr)
+            lat, misses, errors = [], 0, slots * len(plant_ids)
     else:
         try:
             lat, misses, errors = _http_worker(host, port, plant_ids, sc, policy, seed, slots,
@@ -505,7 +512,7 @@ def _steal_ms() -> float | None:
 
 
 def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, workers,
-          service_pid=None, token=None, offset=0, connect=None):
+          service_pid=None, token=None, offset=0, connect=None, zenoh_auth=None):
     """Run one load stage of ``n_plants`` plants for ``slots`` slots; returns its figures."""
     workers = max(1, min(workers, n_plants))
     groups = [[] for _ in range(workers)]
@@ -532,7 +539,7 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
     try:
         with ctx.Pool(workers) as pool:
             res = pool.map(_worker, [(host, port, g, scenario_path, policy, seed, slots,
-                                      slot_ms, t0, token, connect, ph)
+                                      slot_ms, t0, token, connect, ph, zenoh_auth)
                                      for g, ph in zip(groups, phases, strict=True)])
     finally:
         stop.set()
@@ -571,7 +578,7 @@ def _ms(v) -> str:
 def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_ms: float,
          start: int, step: int, max_plants: int, workers: int, service_pid=None, token=None,
          budget_s: float = 300.0, log=print, connect: str | None = None,
-         rerun_stalled: bool = True, min_steps: int = 0):
+         rerun_stalled: bool = True, min_steps: int = 0, zenoh_auth=None):
     """Stages of growing size until a stage fails; the capacity is the last one that held.
 
     A stage of ``n`` plants runs ``max(slots, ⌈min_steps / n⌉)`` slots. The result says
@@ -599,7 +606,7 @@ def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_
             break
         n_slots = max(slots, -(-min_steps // n))
         st = stage(host, port, n, scenario_path, policy, seed, n_slots, slot_ms, workers,
-                   service_pid, token, offset, connect)
+                   service_pid, token, offset, connect, zenoh_auth)
         offset += n
         ok = st["miss_rate"] <= MISS_LIMIT and (st["p99_ms"] or 1e9) <= slot_ms
         st["held"] = ok
@@ -612,7 +619,8 @@ def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_
         st["rerun"] = bool(not ok and not rerun and rerun_stalled and stalled)
         stages.append(st)
         log(f"{n:>4} plants, {n_slots} slots: misses {100 * st['miss_rate']:.2f} %, "
-            f"p50 {st['p50_ms']:.2f} ms, p99 {st['p99_ms']:.2f} ms, "
+            f"p50 {st['p50_ms'] or float('nan'):.2f} ms, "
+            f"p99 {st['p99_ms'] or float('nan'):.2f} ms, "
             f"{st['steps_per_s']:.0f} steps/s, client CPU {st['client_cpu_s']:.1f} s, service CPU "
             f"{st['service_cpu_s'] if st['service_cpu_s'] is not None else float('nan'):.1f} s, "
             f"stalls > {STALL_MS:.0f} ms {st['stalls']} (worst {st['worst_stall_ms'] or 0:.1f}),"
@@ -669,7 +677,8 @@ def write_report(res: dict, path: str, command: str) -> None:
         held = "yes" if s["held"] else "no, run again (stall)" if s.get("rerun") \
             else "no"
         lines.append(f"| {s['plants']} | {s['slots']} | {s['steps']} | "
-                     f"{100 * s['miss_rate']:.2f} | {s['p50_ms']:.2f} | {s['p99_ms']:.2f} | "
+                     f"{100 * s['miss_rate']:.2f} | {s['p50_ms'] or float('nan'):.2f} | "
+                     f"{s['p99_ms'] or float('nan'):.2f} | "
                      f"{s['steps_per_s']:.0f} | "
                      f"{s['client_cpu_s']:.1f} | {svc} | {s['wall_s']:.1f} | {stall} | "
                      f"{steal} | {held} |")

@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 
 
@@ -29,13 +30,19 @@ class ServiceProcess:
         self.env = {**os.environ, **(env or {})}
         self.log_path = log_path
         self.proc: subprocess.Popen | None = None
+        self._out = None  # the output when there is no log file: read to say why a start failed
 
     @property
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
     def start(self, timeout_s: float = 30.0) -> None:
-        log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL
+        if self.log_path:
+            log = open(self.log_path, "ab")
+        else:
+            if self._out is not None:
+                self._out.close()
+            log = self._out = tempfile.TemporaryFile()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "service", "--host", "127.0.0.1", "--port", str(self.port),
              *self.args], stdout=log, stderr=subprocess.STDOUT, env=self.env)
@@ -43,7 +50,7 @@ class ServiceProcess:
         while time.monotonic() < end:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"the service exited with status {self.proc.returncode} "
-                                   "before it was ready")
+                                   f"before it was ready{self._last_line()}")
             try:
                 c = http.client.HTTPConnection("127.0.0.1", self.port, timeout=1.0)
                 c.request("GET", "/readyz")
@@ -57,6 +64,14 @@ class ServiceProcess:
             time.sleep(0.1)
         self.stop()
         raise RuntimeError(f"the service was not ready within {timeout_s:.0f} s")
+
+    def _last_line(self) -> str:
+        """': <the last line the service wrote>' (a refusal says why there), or ''."""
+        if self._out is None:
+            return ""
+        self._out.seek(0)
+        lines = self._out.read().decode("utf-8", "replace").strip().splitlines()
+        return f": {lines[-1]}" if lines else ""
 
     def stop(self, kill: bool = False, timeout_s: float = 10.0) -> None:
         if self.proc is None or self.proc.poll() is not None:

@@ -11,8 +11,10 @@ from __future__ import annotations
 import collections
 import http.client
 import json
+import os
 import threading
 import time
+from dataclasses import dataclass
 from urllib.parse import urlparse
 
 
@@ -104,8 +106,11 @@ class HttpTransport:
     def metrics_text(self) -> str:
         """``GET /metrics`` (Prometheus text), on its own short-lived connection."""
         c = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout_s)
+        headers = {"Accept": "text/plain"}
+        if "Authorization" in self.headers:  # a service with a read token
+            headers["Authorization"] = self.headers["Authorization"]
         try:
-            c.request("GET", "/metrics", headers={"Accept": "text/plain"})
+            c.request("GET", "/metrics", headers=headers)
             r = c.getresponse()
             raw = r.read()
         except (OSError, http.client.HTTPException) as e:
@@ -167,16 +172,87 @@ class InprocTransport:
         pass
 
 
-def zenoh_config(connect: str | None, mode: str = "client"):
-    """A zenoh config that reaches ``connect`` only (multicast scouting off)."""
-    import zenoh
+@dataclass(frozen=True)
+class ZenohAuth:
+    """What a client presents to a secured zenoh service: files only, no secret inline.
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode if connect else "peer"))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps([connect]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
+    ``credentials``: ``user:password`` on one line (zenoh user/password authentication);
+    ``ca``: the CA certificate the service's certificate is checked against (tls/
+    endpoints); ``cert``, ``key``: this client's certificate for mutual TLS; ``config``: a
+    zenoh JSON5 file applied first. ``acl``: for a service that the command starts itself
+    (``sim demo``, the benchmarks), its access control file.
+    """
+
+    credentials: str | None = None
+    ca: str | None = None
+    cert: str | None = None
+    key: str | None = None
+    config: str | None = None
+    acl: str | None = None
+
+    @classmethod
+    def from_args(cls, args) -> ZenohAuth:
+        """From the options of :func:`add_zenoh_options`."""
+        return cls(**{f: getattr(args, f"zenoh_{f}", None)
+                      for f in ("credentials", "ca", "cert", "key", "config", "acl")})
+
+    @property
+    def tls(self) -> bool:
+        return self.ca is not None or self.cert is not None
+
+    @property
+    def scheme(self) -> str:
+        """The link protocol of endpoints to a service secured so: ``tls`` or ``tcp``."""
+        return "tls" if self.tls else "tcp"
+
+    def client_fields(self) -> dict:
+        return {"credentials": self.credentials, "ca": self.ca, "cert": self.cert,
+                "key": self.key, "config": self.config}
+
+    def service_args(self) -> list[str]:
+        """Flags of a loopback ``python -m service`` that these options get into: the
+        credentials as its one user, the certificate as its own (with mutual TLS: the
+        client presents the same one), the ACL."""
+        if self.tls and (self.cert is None or self.ca is None):
+            raise ValueError("a service started here needs --zenoh-ca, --zenoh-cert and "
+                             "--zenoh-key for its TLS listener (one certificate for both ends)")
+        out = []
+        for flag, v in (("--zenoh-users", self.credentials), ("--zenoh-ca", self.ca),
+                        ("--zenoh-cert", self.cert), ("--zenoh-key", self.key),
+                        ("--zenoh-acl", self.acl)):
+            if v is not None:
+                out += [flag, os.path.abspath(v)]  # the service may run elsewhere
+        if self.cert is not None:
+            out.append("--zenoh-mtls")
+        return out
+
+
+def add_zenoh_options(parser, service: bool = False) -> None:
+    """The zenoh security options every client shares (``sim run``, ``sim load``, ``sim
+    demo``, the benchmarks); ``service``: the command may start its own service, which then
+    takes an ACL too."""
+    g = parser.add_argument_group("zenoh security", "files only: no secret on the command line")
+    g.add_argument("--zenoh-credentials", metavar="FILE",
+                   help="'user:password' on one line (zenoh user/password authentication)")
+    g.add_argument("--zenoh-ca", metavar="FILE",
+                   help="CA certificate (PEM) that the service's certificate is checked "
+                   "against; endpoints are then tls/")
+    g.add_argument("--zenoh-cert", metavar="FILE",
+                   help="this client's certificate (PEM), for mutual TLS")
+    g.add_argument("--zenoh-key", metavar="FILE", help="its private key (PEM)")
+    g.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 config applied first")
+    if service:
+        g.add_argument("--zenoh-acl", metavar="FILE",
+                       help="the access control file of the service started here")
+
+
+def zenoh_config(connect: str | None, mode: str = "client", auth: ZenohAuth | None = None):
+    """A zenoh config that reaches ``connect`` only (multicast scouting off), presenting
+    ``auth``."""
+    from service.zenoh_security import client_config
+
+    fields = auth.client_fields() if auth is not None else {}
+    return client_config([connect] if connect else [], mode, **fields)
 
 
 class ZenohTransport:
@@ -193,12 +269,18 @@ class ZenohTransport:
     """
 
     def __init__(self, connect: str = "tcp/127.0.0.1:7447", create_url: str | None = None,
-                 lockstep_timeout_s: float | None = None):
+                 lockstep_timeout_s: float | None = None, token: str | None = None,
+                 auth: ZenohAuth | None = None):
         import zenoh
 
         self.zenoh = zenoh
-        self.session = zenoh.open(zenoh_config(connect))
-        self.http = HttpTransport(create_url) if create_url else None
+        conf = zenoh_config(connect, auth=auth)
+        try:
+            self.session = zenoh.open(conf)
+        except zenoh.ZError as e:
+            raise TransportError(f"no zenoh session with {connect} (nothing listens there, or "
+                                 f"it refused the credentials or certificate): {e}") from None
+        self.http = HttpTransport(create_url, token=token) if create_url else None
         self.lockstep_timeout_s = lockstep_timeout_s
         self._plants = {}
 
