@@ -11,14 +11,14 @@ import inspect
 import logging
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from . import __version__
-from .api import ops, plants, step
+from .api import ops, plants, replies, step
 from .api.deps import Services
 from .config import Settings, get_settings
 from .controller import Plants
@@ -162,17 +162,32 @@ class _TooLargeError(Exception):
 
 
 async def _too_large(send, limit):
-    body = JSONResponse({"detail": f"request body over {limit} bytes"}, status_code=413).body
-    await send({"type": "http.response.start", "status": 413,
-                "headers": [(b"content-type", b"application/json"),
-                            (b"content-length", str(len(body)).encode())]})
+    status, body, headers = replies.error(413, f"request body over {limit} bytes")
+    await send({"type": "http.response.start", "status": status,
+                "headers": [*headers, (b"content-length", str(len(body)).encode())]})
     await send({"type": "http.response.body", "body": body})
 
 
-def _install_handlers(app: FastAPI) -> None:
-    @app.exception_handler(BadInputError)
-    async def _bad_input(request: Request, e: BadInputError):
-        return JSONResponse({"detail": e.detail()}, status_code=422)
+def _reply(status: int, detail, headers: dict | None = None) -> Response:
+    status, body, raw = replies.error(status, detail, headers)
+    return Response(body, status_code=status,
+                    headers={k.decode("latin-1"): v.decode("latin-1") for k, v in raw})
+
+
+def allowed_methods(routes, scope) -> str:
+    """The ``Allow`` header of a path: the methods of every route that matches it (Starlette
+    names only the first route's, and each method here is a route of its own)."""
+    methods = {"OPTIONS"}
+    for route in routes:
+        if route.matches(scope)[0] != Match.NONE:
+            methods |= route.methods
+    return ", ".join(sorted(methods))
+
+
+def _install_handlers(app: FastAPI, routers) -> None:
+    # the routes themselves: FastAPI may wrap an included router in an object of its own
+    routes = [r for r in app.router.routes if getattr(r, "methods", None)]
+    routes += [r for router in routers for r in router.routes if getattr(r, "methods", None)]
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, e: RequestValidationError):
@@ -181,25 +196,32 @@ def _install_handlers(app: FastAPI) -> None:
              "type": err.get("type", "value_error")}
             for err in e.errors()
         ]
-        return JSONResponse({"detail": detail}, status_code=422)
+        return _reply(422, detail)
 
-    @app.exception_handler(SlotConflictError)
-    async def _conflict(request: Request, e: SlotConflictError):
-        return JSONResponse({"detail": str(e)}, status_code=409)
+    async def _domain(request: Request, e: Exception):
+        return _reply(*replies.refusal(e))
 
-    @app.exception_handler(PlantNotFoundError)
-    async def _not_found(request: Request, e: PlantNotFoundError):
-        return JSONResponse({"detail": str(e)}, status_code=404)
+    for kind in (BadInputError, SlotConflictError, PlantNotFoundError):
+        app.add_exception_handler(kind, _domain)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, e: StarletteHTTPException):
-        return JSONResponse({"detail": e.detail}, status_code=e.status_code,
-                            headers=getattr(e, "headers", None))
+        headers = getattr(e, "headers", None)
+        if e.status_code == 405:
+            allow = allowed_methods(routes, request.scope)
+            if request.method == "OPTIONS":  # what the path supports, asked for
+                return Response(status_code=204, headers={"Allow": allow})
+            headers = {**(headers or {}), "Allow": allow}
+        elif e.status_code == 400 and isinstance(e.__cause__, ValueError):
+            # a body FastAPI could not decode (not UTF-8): bad input, as on the slot path
+            return _reply(422, [{"loc": ["body"], "msg": "the body is not JSON (UTF-8)",
+                                 "type": "json_invalid"}])
+        return _reply(e.status_code, e.detail, headers)
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, e: Exception):
         log.exception("internal error on %s %s", request.method, request.url.path)
-        return JSONResponse({"detail": "internal error"}, status_code=500)
+        return _reply(500, "internal error")
 
 
 def _no_telemetry() -> dict:
@@ -221,10 +243,10 @@ def create_app() -> FastAPI:
         lifespan=lifespan,
         **_no_telemetry(),
     )
-    app.include_router(step.router)
-    app.include_router(plants.router)
-    app.include_router(ops.router)
-    _install_handlers(app)
+    routers = (step.router, plants.router, ops.router)
+    for router in routers:
+        app.include_router(router)
+    _install_handlers(app, routers)
     default_limit = Settings.model_fields["security"].default_factory().max_body_bytes
 
     def limit_of():

@@ -35,3 +35,40 @@ def test_openapi_has_step_contract_and_examples():
     for path in ("/v1/plants/{plant_id}", "/v1/plants/{plant_id}/reset",
                  "/v1/plants/{plant_id}/state", "/v1/model", "/healthz", "/readyz", "/metrics"):
         assert path in schema["paths"]
+
+
+def test_openapi_documents_every_status_and_the_token():
+    """Each operation names the statuses the service answers it with (SPEC §5, "Failure
+    model"); the guarded ones name the bearer scheme and 401 (the reads: as an option)."""
+    schema = json.loads((ROOT / "openapi" / "openapi.json").read_text())
+    paths = schema["paths"]
+    expect = {
+        ("post", "/step"): {"200", "401", "409", "413", "422", "503"},
+        ("post", "/v1/plants/{plant_id}/step"): {"200", "401", "404", "409", "413", "422",
+                                                 "503"},
+        ("put", "/v1/plants/{plant_id}"): {"200", "401", "413", "422", "503"},
+        ("delete", "/v1/plants/{plant_id}"): {"204", "401", "404", "409", "422", "503"},
+        ("get", "/v1/plants/{plant_id}"): {"200", "401", "404", "422", "503"},
+        ("post", "/v1/plants/{plant_id}/reset"): {"200", "401", "404", "422", "503"},
+        ("get", "/v1/plants/{plant_id}/state"): {"200", "401", "404", "422", "503"},
+        ("get", "/v1/model"): {"200", "401", "404", "422", "503"},
+        ("get", "/metrics"): {"200", "401", "503"},
+        ("get", "/readyz"): {"200", "503"},
+        ("get", "/healthz"): {"200"},
+    }
+    for (method, path), statuses in expect.items():
+        op = paths[path][method]
+        assert set(op["responses"]) == statuses, (method, path, sorted(op["responses"]))
+        if "401" not in statuses:
+            assert "security" not in op, (method, path)
+        elif method == "get":  # the read token is the service's option: so is the scheme
+            assert op["security"] == [{"bearer": []}, {}], (method, path)
+        else:
+            assert op["security"] == [{"bearer": []}], (method, path)
+    assert schema["components"]["securitySchemes"]["bearer"] == {
+        "type": "http", "scheme": "bearer",
+        "description": schema["components"]["securitySchemes"]["bearer"]["description"]}
+    comps = schema["components"]["schemas"]
+    seed = comps["PlantConfig"]["properties"]["seed"]
+    assert seed["type"] == "integer" and seed["minimum"] == 0
+    assert comps["StepRequest"]["properties"]["slot"]["maximum"] == 2**63 - 1

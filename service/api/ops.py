@@ -9,13 +9,17 @@ from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from ..schemas import PLANT_ID, ModelInfo
-from .deps import ServicesDep
+from . import replies
+from .deps import READ_OPENAPI, ReadTokenDep, ServicesDep
 
 router = APIRouter(tags=["operations"])
 
 
-@router.get("/v1/model", summary="The model a plant runs (default plant unless named)")
-async def model_info(svc: ServicesDep,
+@router.get("/v1/model", summary="The model a plant runs (default plant unless named)",
+            openapi_extra=READ_OPENAPI,
+            responses={**replies.NOT_FOUND, **replies.STARTING, **replies.UNAUTHORIZED,
+                       **replies.invalid("The plant id is not one.")})
+async def model_info(svc: ServicesDep, _read: ReadTokenDep,
                      plant: str = Query("default", pattern=PLANT_ID)) -> ModelInfo:
     ctl = svc.plants.get(plant)
     st = ctl.model
@@ -38,7 +42,7 @@ async def healthz() -> dict:
 
 
 @router.get("/readyz", summary="Readiness: plants built, model loaded or fallen back, zenoh up",
-            responses={503: {"description": "Not ready."}})
+            responses={503: {"description": "Not ready (or starting)."}})
 async def readyz(svc: ServicesDep):
     zenoh_ok = svc.zenoh is None or svc.zenoh.running
     ready = svc.ready and zenoh_ok
@@ -51,8 +55,11 @@ async def readyz(svc: ServicesDep):
     return JSONResponse(body, status_code=200 if ready else 503)
 
 
-@router.get("/metrics", summary="Prometheus metrics", response_class=Response)
-async def metrics(svc: ServicesDep) -> Response:
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response,
+            openapi_extra=READ_OPENAPI,
+            responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {
+                "schema": {"type": "string"}}}}, **replies.STARTING, **replies.UNAUTHORIZED})
+async def metrics(svc: ServicesDep, _read: ReadTokenDep) -> Response:
     # rendered off the event loop: with many plants it takes tens of milliseconds (about
     # 100 ms at 200 plants here), which would hold every plant's step for that long; in a
     # thread the interpreter hands the loop back every switch interval

@@ -5,21 +5,37 @@ from __future__ import annotations
 import gc
 from typing import Annotated
 
+import numpy as np
 from fastapi import APIRouter, HTTPException, Path, Response
 
+from ..errors import BadInputError
 from ..schemas import PLANT_ID, PlantConfig, PlantState, PlantSummary
-from .deps import ServicesDep, TokenDep
+from . import replies
+from .deps import READ_OPENAPI, ReadTokenDep, ServicesDep, TokenDep
 
 router = APIRouter(prefix="/v1/plants", tags=["plants"])
 PlantId = Annotated[str, Path(pattern=PLANT_ID, description="Plant id (letters, digits, -_.)")]
+_BAD_ID = replies.invalid("The plant id is not one (letters, digits, -_., at most 64).")
 
 
 @router.put("/{plant_id}", summary="Create or replace a plant (replacing resets it)",
-            responses={401: {"description": "Missing or wrong bearer token."},
-                       422: {"description": "Bad scenario, policy or prior."}})
+            responses={**replies.UNAUTHORIZED, **replies.TOO_LARGE, **replies.STARTING,
+                       **replies.invalid(
+                           "Bad plant id or body, named in detail: an unknown scenario name, "
+                           "an inline scenario that is not a consistent plant, a model with a "
+                           "policy other than gca, a loss-aware policy whose design does not "
+                           "converge for this plant or lacks its loss rates, a plant without "
+                           "an LQR design, x0 / P0 not of the scenario's K (P0 symmetric PSD)."
+                       )})
 async def put_plant(plant_id: PlantId, config: PlantConfig, svc: ServicesDep,
                     _auth: TokenDep) -> PlantSummary:
-    ctl = svc.plants.put(plant_id, config)
+    try:
+        ctl = svc.plants.put(plant_id, config)
+    except np.linalg.LinAlgError as e:
+        # a scenario that from_dict accepts can still have no LQR design (A, B not
+        # stabilisable): the request's plant is at fault, not the service
+        raise BadInputError("scenario", f"no LQR design for this plant ({e}): is (A, B) "
+                            "stabilisable?") from None
     if svc.store is not None:
         svc.store.save(ctl)
     # the plant lives until replaced: like start-up's objects (app.lifespan), keep what
@@ -30,10 +46,10 @@ async def put_plant(plant_id: PlantId, config: PlantConfig, svc: ServicesDep,
 
 @router.delete("/{plant_id}", summary="Delete a plant, its state file and its metrics",
                status_code=204, response_class=Response,
-               responses={204: {"description": "Deleted."},
-                          401: {"description": "Missing or wrong bearer token."},
-                          404: {"description": "No such plant."},
-                          409: {"description": "The default plant cannot be deleted."}})
+               responses={204: {"description": "Deleted."}, **replies.UNAUTHORIZED,
+                          **replies.NOT_FOUND,
+                          **replies.conflict("The default plant cannot be deleted."),
+                          **_BAD_ID, **replies.STARTING})
 async def delete_plant(plant_id: PlantId, svc: ServicesDep, _auth: TokenDep) -> Response:
     if plant_id == "default":
         raise HTTPException(409, "the default plant serves POST /step and comes from the "
@@ -46,13 +62,19 @@ async def delete_plant(plant_id: PlantId, svc: ServicesDep, _auth: TokenDep) -> 
     return Response(status_code=204)
 
 
-@router.get("/{plant_id}", summary="A plant's configuration")
-async def get_plant(plant_id: PlantId, svc: ServicesDep) -> PlantSummary:
+@router.get("/{plant_id}", summary="A plant's configuration",
+            openapi_extra=READ_OPENAPI,
+            responses={**replies.NOT_FOUND, **_BAD_ID, **replies.STARTING,
+                       **replies.UNAUTHORIZED})
+async def get_plant(plant_id: PlantId, svc: ServicesDep, _read: ReadTokenDep) -> PlantSummary:
     return PlantSummary(**svc.plants.get(plant_id).summary())
 
 
+# exclude_unset on the state: its last_reply is the reply as it was sent (no default added)
 @router.post("/{plant_id}/reset", summary="Reset a plant to its prior",
-             responses={401: {"description": "Missing or wrong bearer token."}})
+             response_model_exclude_unset=True,
+             responses={**replies.UNAUTHORIZED, **replies.NOT_FOUND, **_BAD_ID,
+                        **replies.STARTING})
 async def reset_plant(plant_id: PlantId, svc: ServicesDep, _auth: TokenDep) -> PlantState:
     ctl = svc.plants.get(plant_id)
     ctl.reset()
@@ -61,6 +83,10 @@ async def reset_plant(plant_id: PlantId, svc: ServicesDep, _auth: TokenDep) -> P
     return PlantState(**ctl.state())
 
 
-@router.get("/{plant_id}/state", summary="Estimator, slot and scheduler state")
-async def plant_state(plant_id: PlantId, svc: ServicesDep) -> PlantState:
+@router.get("/{plant_id}/state", summary="Estimator, slot and scheduler state",
+            response_model_exclude_unset=True,
+            openapi_extra=READ_OPENAPI,
+            responses={**replies.NOT_FOUND, **_BAD_ID, **replies.STARTING,
+                       **replies.UNAUTHORIZED})
+async def plant_state(plant_id: PlantId, svc: ServicesDep, _read: ReadTokenDep) -> PlantState:
     return PlantState(**svc.plants.get(plant_id).state())

@@ -15,8 +15,6 @@ much as the controller step itself (≈ 100 µs a request measured here).
 from __future__ import annotations
 
 import asyncio
-import hmac
-import json
 import logging
 import re
 import time
@@ -26,28 +24,34 @@ from fastapi import APIRouter, Path, Request, Response
 from pydantic import ValidationError
 
 from ..controller import step_batch
-from ..errors import BadInputError, PlantNotFoundError, SlotConflictError
+from ..errors import PlantNotFoundError
 from ..schemas import PLANT_ID, StepReply, StepRequest
-from .deps import Services, services_of
+from . import replies
+from .deps import SECURITY, Services, authorized, services_of
 
 log = logging.getLogger("service.api")
 router = APIRouter(tags=["step"])
 _PLANT = re.compile(PLANT_ID)
-_JSON = [(b"content-type", b"application/json")]
+_JSON = replies.JSON
+_error = replies.error
 
-_BODY = {
+_OPENAPI = {
     "requestBody": {
         "required": True,
         "content": {"application/json": {"schema": {"$ref": "#/components/schemas/StepRequest"}}},
-    }
+    },
+    # the route checks the token itself (handle_steps), not through FastAPI's dependency
+    "security": SECURITY,
 }
 _RESPONSES = {
     200: {"model": StepReply, "description": "The assignment and commands of the slot."},
-    401: {"description": "Missing or wrong bearer token."},
-    404: {"description": "No such plant."},
-    409: {"description": "The slot was answered with another body, or is older."},
-    413: {"description": "Request too large."},
-    422: {"description": "Bad input; the controller state is unchanged."},
+    **replies.UNAUTHORIZED,
+    **replies.conflict("The slot was answered with another body, or is older."),
+    **replies.TOO_LARGE,
+    **replies.invalid("Bad input (named in detail: shapes, NaN/inf, gains <= 0, indices, "
+                      "duplicates, packets from devices not scheduled in slot s−1, unknown "
+                      "fields, a plant id that is not one); the controller state is unchanged."),
+    **replies.STARTING,
 }
 
 
@@ -58,28 +62,11 @@ def validation_errors(e: ValidationError) -> list[dict]:
     ]
 
 
-def _error(status: int, detail) -> tuple[int, bytes, list]:
-    headers = list(_JSON)
-    if status == 401:
-        headers.append((b"www-authenticate", b"Bearer"))
-    return status, json.dumps({"detail": detail}).encode(), headers
-
-
-def _authorized(svc: Services, authorization: bytes | None) -> bool:
-    token = svc.settings.security.token
-    if token is None:
-        return True
-    scheme, _, value = (authorization or b"").partition(b" ")
-    return scheme.lower() == b"bearer" and hmac.compare_digest(
-        value, token.get_secret_value().encode())
-
-
 def _outcome(svc: Services, plant_id: str, ctl, result) -> tuple[int, bytes, list]:
-    if isinstance(result, BadInputError):
-        return _error(422, result.detail())
-    if isinstance(result, SlotConflictError):
-        return _error(409, str(result))
     if isinstance(result, Exception):
+        refused = replies.refusal(result)
+        if refused is not None:
+            return _error(*refused)
         log.error("internal error stepping plant %s", plant_id, exc_info=result)
         return _error(500, "internal error")
     body, stepped = result
@@ -94,14 +81,15 @@ def handle_steps(svc: Services, requests) -> list[tuple[int, bytes, list]]:
     raises for a client error."""
     out: list = [None] * len(requests)
     batch, where = [], []
+    token = svc.settings.security.token
     for i, (plant_id, raw, authorization, t_recv) in enumerate(requests):
-        if not _authorized(svc, authorization):
+        if not authorized(token, authorization):
             out[i] = _error(401, "missing or wrong bearer token")
             continue
         try:
             ctl = svc.plants.get(plant_id)
         except PlantNotFoundError as e:
-            out[i] = _error(404, str(e))
+            out[i] = _error(*replies.refusal(e))
             continue
         try:
             req = StepRequest.model_validate_json(raw)
@@ -173,14 +161,14 @@ async def _route(plant_id: str, request: Request) -> Response:
                     headers={k.decode(): v.decode() for k, v in headers})
 
 
-@router.post("/step", summary="Step the default plant", openapi_extra=_BODY,
+@router.post("/step", summary="Step the default plant", openapi_extra=_OPENAPI,
              responses=_RESPONSES, response_class=Response)
 async def step_default(request: Request) -> Response:
     return await _route("default", request)
 
 
-@router.post("/v1/plants/{plant_id}/step", summary="Step a plant", openapi_extra=_BODY,
-             responses=_RESPONSES, response_class=Response)
+@router.post("/v1/plants/{plant_id}/step", summary="Step a plant", openapi_extra=_OPENAPI,
+             responses={**_RESPONSES, **replies.NOT_FOUND}, response_class=Response)
 async def step_plant(
     plant_id: Annotated[str, Path(pattern=PLANT_ID)], request: Request
 ) -> Response:
