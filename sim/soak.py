@@ -26,7 +26,9 @@ import json
 import math
 import multiprocessing as mp
 import os
+import re
 import select
+import shutil
 import signal
 import subprocess
 import sys
@@ -92,6 +94,7 @@ class Tally:
         self.last_open = -1
         self.replies = None if plant_ids is None else {p: [] for p in plant_ids}
         self.failures = None if plant_ids is None else {p: [] for p in plant_ids}
+        self.examples: dict[str, list] = {}  # status → the first non-2xx replies' bodies
 
     def _bucket(self, s: int) -> dict:
         i = int((self.slot_time[s] - self.t0) // self.bucket_s)
@@ -235,9 +238,13 @@ def drive(transport: str, sc, plants, slots: int, slot_ms: float, t0: float, tal
 
     def take(g, i, s, t_tx, dt, rep):
         try:
-            chans, u, _ = reply_channels(rep, s, sc.M, sc.N, sc.L)
+            chans, u, j_est = reply_channels(rep, s, sc.M, sc.N, sc.L)
         except ReplyError as e:
             tally.fail(g.ids[i], s, "exceptions", f"reply does not fit: {e}"[:80])
+            return
+        if not (math.isfinite(j_est) and all(map(math.isfinite, u))):
+            # SPEC §5: never inf or NaN; a plant fed one would carry it into every packet
+            tally.fail(g.ids[i], s, "exceptions", "non-finite number in the reply")
             return
         in_time = s == g.s and dt <= slot_s
         tally.reply(g.ids[i], s, t_tx, dt, rep, in_time)
@@ -256,6 +263,10 @@ def drive(transport: str, sc, plants, slots: int, slot_ms: float, t0: float, tal
                 s, t_tx = c.out.popleft()
                 if status >= 300:
                     tally.fail(g.ids[i], s, "non_2xx", str(status))
+                    ex = tally.examples.setdefault(str(status), [])
+                    if len(ex) < 3:
+                        ex.append(f"{g.ids[i]} slot {s}: "
+                                  f"{payload[:400].decode('utf-8', 'replace')}")
                     continue
                 try:
                     rep = json.loads(payload)
@@ -435,13 +446,44 @@ def _relay_main(endpoint: str) -> int:
 
 
 def log_errors(path) -> list[str]:
-    """Lines of a service log that report an error (ERROR, CRITICAL, a traceback)."""
+    """The records of a service log that report an error (ERROR or CRITICAL, or a
+    traceback outside a record), each with the lines that follow it up to the next
+    record (its traceback)."""
     try:
-        text = Path(path).read_text(errors="replace")
+        lines = Path(path).read_text(errors="replace").splitlines()
     except OSError:
         return []
-    return [ln for ln in text.splitlines()
-            if " ERROR " in ln or " CRITICAL " in ln or ln.startswith("Traceback")]
+    out, cur = [], None
+    for ln in lines:
+        record = ln[:4].isdigit() and ln[4:5] == "-"  # '2026-…': a record of the logger
+        if record or ln.startswith("Traceback"):
+            if cur is not None:
+                out.append("\n".join(cur))
+            bad = not record or " ERROR " in ln or " CRITICAL " in ln
+            cur = [ln] if bad else None
+        elif cur is not None:
+            cur.append(ln)
+    if cur is not None:
+        out.append("\n".join(cur))
+    return out
+
+
+def _distinct(records: list[str], n: int = 3, tail: int = 12) -> list[str]:
+    """The first ``n`` records that end differently, each cut to its last ``tail`` lines
+    (where a traceback names the error)."""
+    seen, out = set(), []
+    for r in records:
+        # file names from the package (or site-packages) on, not where it is installed
+        lines = re.sub(r'File "[^"]*?/((?:site-packages|service|sim|wncs)/)', r'File "\1',
+                       r).splitlines()
+        if lines[-1] in seen:
+            continue
+        seen.add(lines[-1])
+        out.append("\n".join(lines[:1] + (["  …"] if len(lines) > tail + 1 else [])
+                             + lines[1:][-tail:]))
+        if len(out) == n:
+            break
+    return out
 
 
 def _spec(sc, policy, seed, slot_ms) -> dict:
@@ -606,7 +648,7 @@ def _soak_worker(args):
     c0 = cpu_seconds()
     drive(transport, sc, plants, slots, slot_ms, t0, tally, url=url, spec=spec,
           connect=connect, token=token, phases=phases)
-    return tally.packed(), cpu_seconds() - c0
+    return tally.packed(), cpu_seconds() - c0, tally.examples
 
 
 def _pct(a, q):
@@ -654,10 +696,11 @@ def soak(transport: str, plants: int, minutes: float, slot_ms: float, scenario_p
          policy: str = "gca", seed: int = 0, url: str | None = None,
          connect: str | None = None, service_pid: int | None = None, workers: int = 2,
          warmup_s: float | None = None, sample_s: float = 5.0, state_every: int = 100,
-         token: str | None = None, log=print) -> dict:
+         token: str | None = None, service_log: str | None = None, log=print) -> dict:
     """Paced traffic of ``plants`` plants for ``minutes`` against the service at ``url``
     (``service_pid`` for its memory and CPU) or, without ``url``, one started here with a
-    state directory written every ``state_every`` slots (0: none), its log read for errors.
+    state directory written every ``state_every`` slots (0: none), its log read for errors
+    (and kept at ``service_log``).
 
     Returns the figures described in docs/simulator.md ("Chaos and soak").
     """
@@ -689,6 +732,8 @@ def soak(transport: str, plants: int, minutes: float, slot_ms: float, scenario_p
     finally:
         if svc is not None:
             svc.stop()
+            if service_log:
+                shutil.copyfile(log_path, service_log)
         if tmp is not None:
             tmp.cleanup()
     res = figures(raw, duration, warmup)
@@ -698,7 +743,7 @@ def soak(transport: str, plants: int, minutes: float, slot_ms: float, scenario_p
                 "service": "started by the soak" if svc is not None else "given (--url)",
                 "state_every": (state_every or None) if svc is not None else None,
                 "service_log_errors": None if errs is None else len(errs),
-                "service_log_excerpt": None if errs is None else errs[:5]})
+                "service_log_excerpt": None if errs is None else _distinct(errs)})
     return res
 
 
@@ -753,8 +798,13 @@ def _traffic(transport, n, duration, slot_ms, sc, scenario_path, spec, url, conn
     text = metrics.metrics_text()
     drops1 = parse_drops(text, ids, requests=http_drops)
     u = urlparse(url)
-    return {"buckets": merge_buckets([p for p, _ in parts]), "samples": samples,
-            "client_cpu_s": sum(c for _, c in parts), "workers": workers,
+    examples: dict[str, list] = {}
+    for _, _, ex in parts:
+        for status, bodies in ex.items():
+            examples.setdefault(status, []).extend(bodies)
+    return {"buckets": merge_buckets([p for p, _, _ in parts]), "samples": samples,
+            "client_cpu_s": sum(c for _, c, _ in parts), "workers": workers,
+            "non_2xx_examples": {k: v[:3] for k, v in sorted(examples.items())},
             "dropped": {r: m - drops0.get(r, 0) for r, m in drops1.items()
                         if m - drops0.get(r, 0)},
             "step_errors": _metric_sums(text, ids, "wncs_step_errors"),
@@ -794,7 +844,8 @@ def figures(raw: dict, duration: float, warmup: float) -> dict:
         "deadline_misses": t["deadline_misses"], "over_budget": t["over_budget"],
         "miss_rate": t["deadline_misses"] / max(1, t["opened"]),
         "errors": t["errors"], "non_2xx": t["non_2xx"], "exceptions": t["exceptions"],
-        "unsent": t["unsent"], "service_missed_slots": t["service_missed"],
+        "unsent": t["unsent"], "non_2xx_examples": raw["non_2xx_examples"],
+        "service_missed_slots": t["service_missed"],
         "fallback_replies": t["fallbacks"], "service_dropped": raw["dropped"],
         "service_step_errors": raw["step_errors"],
         "latency_ms": {"p50": _pct(lat, 50), "p99": _pct(lat, 99), "p999": _pct(lat, 99.9),
@@ -890,9 +941,12 @@ def _render(r: dict) -> list[str]:
         f"| hypervisor steal ms (all CPUs) | {_f(r['steal_ms'], '{:.0f}')} |",
         f"| machine load average (1 min), mean / max | {_f(r['loadavg']['mean'])} / "
         f"{_f(r['loadavg']['max'])} |", ""]
+    if r.get("non_2xx_examples"):
+        lines += ["Error replies (the first of each status):", "", "```",
+                  *[b for v in r["non_2xx_examples"].values() for b in v], "```", ""]
     if r.get("service_log_excerpt"):
-        lines += ["Service log errors (first lines):", "", "```", *r["service_log_excerpt"],
-                  "```", ""]
+        lines += ["Service log errors (the first that end differently, tracebacks cut to "
+                  "their end):", "", "```", *r["service_log_excerpt"], "```", ""]
     unit = 60 if r["series_s"] >= 60 else 1
     lines += [f"Per {r['series_s']:g} s (RSS, steal since the start and the load average at "
               "the end of each):", "",
@@ -969,6 +1023,8 @@ def add_parser(sub) -> None:
     sk.add_argument("--state-every", type=int, default=100,
                     help="the service started here persists state every S slots (0: no "
                     "state directory)")
+    sk.add_argument("--service-log", default=None,
+                    help="keep the log of the service started here in this file")
     sk.add_argument("--out", default=None,
                     help="add the run to this Markdown report (and the .json beside it)")
     sk.add_argument("--json", action="store_true", help="print the figures as one object")
@@ -1015,6 +1071,7 @@ def cmd_soak(args) -> int:
                    connect=args.connect if args.url and args.transport == "zenoh" else None,
                    service_pid=args.service_pid, workers=args.workers,
                    warmup_s=args.warmup_s, state_every=args.state_every, token=args.token,
+                   service_log=args.service_log,
                    log=(lambda *_: None) if quiet else print)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
