@@ -11,7 +11,15 @@ prior x̂(s−1), P(s−1) and the decision of slot s−1; a step for slot s
 3. decides slot s from s(s) = {x̂(s), P(s), u_rx(s−1), G(s)} and keeps the reply,
    so the same slot with the same body replays it byte for byte.
 
-No I/O here except through the callbacks the caller passes.
+A step never wedges the plant: a stage that raises (the estimator, the scheduler's
+memory, the policy, the matching, the reply) is counted in
+``wncs_step_errors_total{plant,stage}``, logged once per run of failing slots, and
+the slot is answered by the fallback on the best estimate left (predict only when
+the update fails, the last prior when that fails too), or, when the fallback
+raises as well, by nothing scheduled and no commands. Only bad input (422) and
+slot conflicts (409) are refused, with the state unchanged.
+
+No I/O here except logging and through the callbacks the caller passes.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ import logging
 import math
 import re
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,26 +40,32 @@ from wncs import estimator
 from wncs.cost import aoi_next
 from wncs.mappings import knowledge
 from wncs.matching import from_channels
-from wncs.policies import Observation, PolicyError
+from wncs.policies import LOSS_AWARE_SCHEDULERS, Observation, PolicyError
 from wncs.scenario import Scenario, ScenarioError, from_dict, load
 
 from .errors import BadInputError, PlantNotFoundError, SlotConflictError
 from .metrics import Metrics
 from .runtime import (
-    FALLBACK_POLICY,
+    SAFE_POLICY,
+    Calibrator,
     GCAPolicy,
     ModelStatus,
     ModelStore,
     build_policy,
+    fallback_name,
     fallback_policy,
-    read_loss_rates,
+    interim_policy,
+    rates_scheduler,
+    read_calibration,
 )
 from .schemas import PlantConfig, StepRequest
 
 log = logging.getLogger("service.controller")
 
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}$")
+SHIPPED_LOSS_RATES = Path(__file__).resolve().parents[1] / "models" / "loss_rates.json"
 SNAPSHOT_VERSION = 1
+RUN_ENDS_AFTER = 100  # slots without a stage failing that end its run of failures (logging)
 
 
 def _num(x: float) -> str:
@@ -75,7 +90,7 @@ def _chans(ch) -> str:
 
 
 def _reply_json(slot, sensor_ch, actuator_ch, u, policy, fallback, state_cost, est_cost,
-                timing, met, missed) -> bytes:
+                timing, met, missed, diverged=False) -> bytes:
     """The reply of SPEC §5 as compact JSON, written by hand: json.dumps costs more
     than the estimator here. Equal to ``json.dumps(reply, separators=(",", ":"))``."""
     ul = u.tolist()
@@ -85,6 +100,7 @@ def _reply_json(slot, sensor_ch, actuator_ch, u, policy, fallback, state_cost, e
         f'{{"slot":{slot},"sensor_channels":[{_chans(sensor_ch)}],'
         f'"actuator_channels":[{_chans(actuator_ch)}],"commands":[{cmds}],'
         f'"policy":{_quoted(policy)},"fallback":{"true" if fallback else "false"},'
+        f'"diverged":{"true" if diverged else "false"},'
         f'"estimate":{{"state_cost":{_num(state_cost)},"estimation_cost":{_num(est_cost)}}},'
         f'"timing_us":{{"estimator":{timing[0]},"policy":{timing[1]},"matching":{timing[2]},'
         f'"total":{timing[3]}}},"deadline_met":{"true" if met else "false"},'
@@ -98,7 +114,9 @@ class Decision:
     u: np.ndarray  # (N,) commands, zero for unscheduled actuators
     policy_ns: int
     matching_ns: int
-    by_fallback: bool
+    by: object | None  # the policy that decided; None: the last-resort decision
+    name: str  # its name, as the reply says
+    fallback: bool  # not the plant's own policy
 
 
 @dataclass
@@ -115,10 +133,23 @@ class Opened:
     t_new: int
     saved: tuple | None  # scheduler memory and policy stream before begin, when randomised
     obs: Observation
+    state_cost: float  # x̂ᵀQx̂ and Tr(QP) of the slot's prior
+    est_cost: float
+    errors: list | None = None  # the stages that raised in this step
+    diverged: bool = False  # the estimator saturated in this step
 
 
 class PlantController:
-    """One plant: its scenario, policy, estimator state and slot bookkeeping."""
+    """One plant: its scenario, policy, estimator state and slot bookkeeping.
+
+    Who answers a slot, in order: the plant's ``policy`` (``stand_in``, its design for
+    no losses, while its loss rates are estimated); the ``fallback`` when that one is
+    missing or raises, or when closing the last slot raised; the last-resort decision
+    (nothing scheduled, no commands) when the fallback raises too. ``pending`` is the
+    background job whose result, ``(policy, fallback, error)`` designed with the
+    estimated loss rates, replaces the stand-ins after the slot in which it is done
+    (a policy whose design failed leaves its stand-in, and ``error``, in place).
+    """
 
     def __init__(
         self,
@@ -130,22 +161,34 @@ class PlantController:
         model: ModelStatus | None,
         slot_ms: float,
         metrics: Metrics,
+        fallback=None,
+        stand_in=None,
+        pending: Future | None = None,
+        loss_rates: str | None = None,
     ):
         self.id = plant_id
         self.config = config
         self.sc = scenario
-        self.policy = policy  # None: gca without a usable model
+        self.policy = policy  # None: gca without a usable model, or stand_in answers
         self.model = model
-        self.fallback = fallback_policy(scenario) if config.policy == "gca" else None
+        self.fallback = fallback if fallback is not None else fallback_policy(scenario)
+        self.stand_in = stand_in
+        self.pending = pending
+        self.loss_rates = loss_rates  # stored | estimating | estimated | failed: … | None
         self.slot_ms = slot_ms
         self.metrics = metrics
         self._m = metrics.plant(plant_id)
         self._x0, self._P0 = self._prior(config)
-        self.filter = estimator.LoopFilter(scenario.A, scenario.B, scenario.C, scenario.V,
-                                           scenario.W)
-        self._fail_logged = 0
+        # the covariance form (x̂, P) until the slot path moves to the square-root
+        # LoopFilter, which carries a factor of P instead
+        loop_filter = getattr(estimator, "CovarianceLoopFilter", estimator.LoopFilter)
+        self.filter = loop_filter(scenario.A, scenario.B, scenario.C, scenario.V, scenario.W)
+        self._failing: dict[str, list] = {}  # stage → [failed slots, clean slots since]
+        self._zero_u = np.zeros(scenario.N)
+        self._safe_D = np.zeros((scenario.D, scenario.L), dtype=bool)
+        self._stage = "policy"
         self.reset()
-        metrics.fallback_active.labels(plant_id).set(1.0 if self.policy is None else 0.0)
+        self._set_active()
 
     # ------------------------------------------------------------------ set-up
     def _prior(self, config: PlantConfig):
@@ -178,11 +221,13 @@ class PlantController:
         self.D_prev: np.ndarray | None = None
         self.u_prev_tx = np.zeros(sc.N)
         self.by_fallback = False
+        self.decider = None  # the policy that decided the last slot (its scheduler observes)
+        self.last_policy: str | None = None
         self.last_body: bytes | None = None
         self.last_request: StepRequest | None = None
         self.last_reply: bytes | None = None
         self.rng = np.random.default_rng(self.config.seed)
-        for p in (self.policy, self.fallback):
+        for p in (self.policy, self.stand_in, self.fallback):
             if p is not None:
                 p.reset([self.rng])
 
@@ -192,8 +237,51 @@ class PlantController:
 
     @property
     def answering(self) -> str:
-        """The policy that answers now (the fallback when gca has no model)."""
-        return FALLBACK_POLICY if self.policy is None else self.config.policy
+        """The policy that answers the next slot when nothing fails."""
+        if self.policy is not None:
+            return self.config.policy
+        if self.stand_in is not None:
+            return self.stand_in.name
+        return self.fallback.name
+
+    def _set_active(self) -> None:
+        self.metrics.fallback_active.labels(self.id).set(0.0 if self.policy is not None
+                                                         else 1.0)
+
+    # ------------------------------------------------------------------ failures
+    def _failed(self, errors: list | None, stage: str, e: BaseException) -> list:
+        """Count a stage that raised (once a slot); log the first slot of a run of them."""
+        errors = [] if errors is None else errors
+        if stage in errors:
+            return errors
+        errors.append(stage)
+        self.metrics.step_errors.labels(self.id, stage).inc()
+        if stage not in self._failing:
+            self._failing[stage] = [0, 0]
+            log.warning("plant %s: %s raised after slot t=%d (%s: %s); answered by %s, "
+                        "not logged again until %d slots step without it", self.id, stage,
+                        self.t, type(e).__name__,
+                        str(e).splitlines()[0][:200] if str(e) else "",
+                        self.fallback.name if stage != "fallback" else SAFE_POLICY,
+                        RUN_ENDS_AFTER)
+        return errors
+
+    def _settle(self, errors: list | None) -> None:
+        """After a committed slot: runs of failures that go on, and those that ended (a run
+        ends after RUN_ENDS_AFTER slots without the stage failing, so that a stage that
+        fails every few slots is one run, not a log line each time)."""
+        errors = errors or ()
+        for stage, run in list(self._failing.items()):
+            if stage in errors:
+                run[0] += 1
+                run[1] = 0
+                continue
+            run[1] += 1
+            if run[1] >= RUN_ENDS_AFTER:
+                del self._failing[stage]
+                log.warning("plant %s: %s has stepped %d slots without failing (t=%d); "
+                            "it failed in %d slot(s) of the run", self.id, stage, run[1],
+                            self.t, run[0])
 
     # ------------------------------------------------------------------ checks
     def _check(self, req: StepRequest):
@@ -252,6 +340,9 @@ class PlantController:
     def step(self, req: StepRequest, raw: bytes | None = None, t_recv: int | None = None):
         """Answer slot ``req.slot``; returns (reply bytes, stepped: bool).
 
+        Whatever raises inside the step (estimator, scheduler memory, policy, matching,
+        reply) is answered by the fallback and counted; the plant is not left behind.
+
         Raises
         ------
         SlotConflictError
@@ -262,12 +353,7 @@ class PlantController:
         op = self.begin(req, raw, t_recv)
         if isinstance(op, bytes):
             return op, False
-        try:
-            dec = self._decide(op.obs)
-        except Exception:
-            self.abandon(op)
-            raise
-        return self.finish(op, dec), True
+        return self.finish(op, self.decide(op)), True
 
     def begin(self, req: StepRequest, raw: bytes | None = None,
               t_recv: int | None = None) -> bytes | Opened:
@@ -297,8 +383,9 @@ class PlantController:
         # ---- close slot s−1 (and the lost slots of a gap)
         t0 = time.perf_counter_ns()
         missed = 0
-        # nothing is committed until the decision exists: an unexpected error (→ 500)
-        # leaves the plant as it was, scheduler memory and policy stream included
+        errors = None
+        # nothing is committed until finish: a step that is not finished leaves the
+        # plant as it was (abandon undoes the scheduler memory and policy stream)
         x_hat, P, u_rx, aoi, t_new = self.x_hat, self.P, self.u_prev, self.aoi, self.t
         saved = None
         if self.slot is not None:
@@ -308,28 +395,55 @@ class PlantController:
                 acked = np.zeros(sc.N, dtype=bool)
                 y = np.zeros(sc.M)
             u1 = np.where(acked, self.u_prev_tx, 0.0)
-            xe, Pe = self.filter.step(self.x_hat[0], self.P[0], y, received, u1)
+            try:
+                xe, Pe = self.filter.step(self.x_hat[0], self.P[0], y, received, u1)
+            except Exception as e:  # the best estimate left: predict only, else the prior
+                errors = self._failed(errors, "estimator", e)
+                try:
+                    xe, Pe = self.filter.predict(self.x_hat[0], self.P[0], u1)
+                except Exception:
+                    xe, Pe = self.x_hat[0], self.P[0]
             x_hat, P, u_rx = xe[None], Pe[None], u1[None]
             delivered = np.concatenate([received, acked])[None]
-            decider = self.fallback if self.by_fallback else self.policy
-            if decider.scheduler.randomised:
-                saved = (decider, decider.scheduler.memory(0), self.rng.bit_generator.state)
-            decider.observe(self.D_prev[None], delivered)
+            decider = self.decider
+            if decider is not None:
+                if decider.scheduler.randomised:
+                    saved = (decider, decider.scheduler.memory(0), self.rng.bit_generator.state)
+                try:
+                    decider.observe(self.D_prev[None], delivered)
+                except Exception as e:
+                    errors = self._failed(errors, "observe", e)
             aoi = aoi_next(self.aoi, delivered)
             if lost > 1:
                 missed = lost - 1
-                zero = np.zeros(sc.N)
+                zero = self._zero_u
                 xe, Pe = x_hat[0], P[0]
-                for _ in range(missed):
-                    xe, Pe = self.filter.predict(xe, Pe, zero)
+                try:
+                    for _ in range(missed):
+                        xe, Pe = self.filter.predict(xe, Pe, zero)
+                except Exception as e:  # the last prior the loop reached
+                    errors = self._failed(errors, "estimator", e)
                 x_hat, P = xe[None], Pe[None]
                 aoi = aoi + missed
                 u_rx = zero[None]
             t_new = self.t + lost
+        # x̂ᵀQx̂ and Tr(QP) of the slot's prior (wncs.cost.cost_parts, unbatched): finite
+        # exactly when every entry of x̂ and P is (and the sums do not overflow)
+        x0 = x_hat[0]
+        state_cost = float(x0 @ sc.Q @ x0)
+        est_cost = float(np.einsum("ij,ji->", sc.Q, P[0]))
+        if not (math.isfinite(state_cost) and math.isfinite(est_cost)):
+            errors = self._failed(errors, "estimator",
+                                  FloatingPointError("estimate is not finite"))
+            x_hat, P = self.x_hat, self.P  # the last prior (finite: it passed this check)
+            x0 = x_hat[0]
+            state_cost = float(x0 @ sc.Q @ x0)
+            est_cost = float(np.einsum("ij,ji->", sc.Q, P[0]))
         t1 = time.perf_counter_ns()
         obs = Observation(t=np.array([t_new]), x_hat=x_hat, P=P, u_prev=u_rx, csi=G[None],
                           aoi=aoi)
-        return Opened(s, raw, req, t_recv, t1 - t0, missed, t_new, saved, obs)
+        return Opened(s, raw, req, t_recv, t1 - t0, missed, t_new, saved, obs, state_cost,
+                      est_cost, errors)
 
     def abandon(self, op: Opened) -> None:
         """Undo what :meth:`begin` did to the scheduler memory and the policy stream."""
@@ -339,70 +453,151 @@ class PlantController:
 
     def finish(self, op: Opened, dec: Decision) -> bytes:
         """Commit slot ``op.slot`` with its decision; returns the reply."""
-        sc = self.sc
         times, m_dead, m_fb, m_missed = self._m
-        obs = op.obs
-        self.x_hat, self.P, self.u_prev, self.aoi, self.t = (
-            obs.x_hat, obs.P, obs.u_prev, obs.aoi, op.t_new)
-        # x̂ᵀQx̂ and Tr(QP) of the slot's prior (wncs.cost.cost_parts, unbatched)
-        x0 = self.x_hat[0]
-        state_cost = float(x0 @ sc.Q @ x0)
-        est_cost = float(np.einsum("ij,ji->", sc.Q, self.P[0]))
-        sensor_ch, actuator_ch = _split(dec.D, sc.M)
-        self.D_prev, self.u_prev_tx, self.by_fallback = dec.D, dec.u, dec.by_fallback
-        self.slot = s = op.slot
         est_ns, missed = op.est_ns, op.missed
         total_ns = time.perf_counter_ns() - op.t_recv
         met = total_ns <= self.slot_ms * 1e6
-        body = _reply_json(
-            s, sensor_ch, actuator_ch, dec.u,
-            FALLBACK_POLICY if dec.by_fallback else self.config.policy, dec.by_fallback,
-            state_cost, est_cost,
-            (est_ns // 1000, dec.policy_ns // 1000, dec.matching_ns // 1000, total_ns // 1000),
-            met, missed,
-        )
+        try:
+            body = self._reply(op, dec, total_ns, met)
+        except Exception as e:  # the fallback's decision, else the last resort
+            op.errors = self._failed(op.errors, "reply", e)
+            dec = self._fallback(op) if dec.by is not self.fallback else self._safe()
+            try:
+                body = self._reply(op, dec, total_ns, met)
+            except Exception as e2:
+                op.errors = self._failed(op.errors, "fallback", e2)
+                dec = self._safe()
+                body = self._reply(op, dec, total_ns, met)
+        obs = op.obs
+        self.x_hat, self.P, self.u_prev, self.aoi, self.t = (
+            obs.x_hat, obs.P, obs.u_prev, obs.aoi, op.t_new)
+        self.D_prev, self.u_prev_tx, self.decider = dec.D, dec.u, dec.by
+        self.by_fallback, self.last_policy = dec.fallback, dec.name
+        self.slot = op.slot
         self.last_body, self.last_request, self.last_reply = op.raw, op.req, body
         times.record(est_ns, dec.policy_ns, dec.matching_ns, total_ns)
         if not met:
             m_dead.inc()
-        if dec.by_fallback:
+        if dec.fallback:
             m_fb.inc()
         if missed:
             m_missed.inc(missed)
+        if op.errors or self._failing:
+            self._settle(op.errors)
+        if self.pending is not None and self.pending.done():
+            self._adopt()
         return body
 
-    def _decide(self, obs: Observation) -> Decision:
-        if isinstance(self.policy, GCAPolicy):
-            try:
-                D, u, p_ns, m_ns = self.policy.decide(obs)
-                return Decision(D, u, p_ns, m_ns, False)
-            except Exception as e:  # a failing graph must not stop the plant
-                self.metrics.fallback_events.labels("failing").inc()
-                if self._fail_logged % 1000 == 0:
-                    log.warning("plant %s: model failed at slot t=%d (%s); answering with %s",
-                                self.id, self.t, str(e).splitlines()[0][:200], FALLBACK_POLICY)
-                self._fail_logged += 1
-                return self._baseline(self.fallback, obs, True)
-        if self.policy is None:
-            return self._baseline(self.fallback, obs, True)
-        return self._baseline(self.policy, obs, False)
+    def wait_ready(self, timeout: float | None = None) -> bool:
+        """Wait for the background loss rates (if any) and switch to what they design now;
+        False when they are still not ready after ``timeout`` seconds."""
+        if self.pending is None:
+            return True
+        try:
+            self.pending.exception(timeout)
+        except TimeoutError:
+            return False
+        self._adopt()
+        return True
 
-    @staticmethod
-    def _baseline(policy, obs, by_fallback) -> Decision:
+    def _reply(self, op: Opened, dec: Decision, total_ns: int, met: bool) -> bytes:
+        sensor_ch, actuator_ch = _split(dec.D, self.sc.M)
+        return _reply_json(
+            op.slot, sensor_ch, actuator_ch, dec.u, dec.name, dec.fallback,
+            op.state_cost, op.est_cost,
+            (op.est_ns // 1000, dec.policy_ns // 1000, dec.matching_ns // 1000,
+             total_ns // 1000),
+            met, op.missed, op.diverged,
+        )
+
+    # ------------------------------------------------------------------ the decision
+    def decide(self, op: Opened) -> Decision:
+        """The decision of slot ``op.slot``; never raises (see the class docstring)."""
+        first = self.policy if self.policy is not None else self.stand_in
+        if first is not None and op.errors is None:
+            try:
+                return self._run(first, op.obs)
+            except Exception as e:  # a failing graph or policy must not stop the plant
+                if first is self.policy and isinstance(first, GCAPolicy):
+                    self.metrics.fallback_events.labels("failing").inc()
+                op.errors = self._failed(op.errors, self._stage, e)
+        return self._fallback(op)
+
+    def _fallback(self, op: Opened) -> Decision:
+        try:
+            return self._run(self.fallback, op.obs)
+        except Exception as e:
+            op.errors = self._failed(op.errors, "fallback", e)
+            return self._safe()
+
+    def _safe(self) -> Decision:
+        """The last resort: nothing scheduled, no commands."""
+        return Decision(self._safe_D, self._zero_u, 0, 0, None, SAFE_POLICY, True)
+
+    def _run(self, policy, obs: Observation) -> Decision:
+        """One policy's decision, with the stage that raised left in ``self._stage``."""
+        fallback = policy is not self.policy
+        if isinstance(policy, GCAPolicy):
+            self._stage = "policy"
+            t0 = time.perf_counter_ns()
+            a_com, a_ctrl = policy.actor.run(obs)
+            t1 = time.perf_counter_ns()
+            self._stage = "matching"
+            D, u, m_ns = policy.match(a_com[0], a_ctrl[0], obs.csi[0])
+            if not math.isfinite(sum(u.tolist())):  # the actor checks its outputs; so do we
+                self._stage = "policy"
+                raise FloatingPointError("gca: commands are not finite")
+            return Decision(D, u, t1 - t0, m_ns, policy, policy.name, fallback)
         # Policy.act, split so that the scheduler (the matching) is timed apart
+        self._stage = "matching"
         t0 = time.perf_counter_ns()
         D = policy.scheduler.schedule(obs)
         t1 = time.perf_counter_ns()
+        self._stage = "policy"
         scheduled = D[:, policy.sc.M :].any(axis=2)
-        u = np.where(scheduled, policy.controller.control(obs, scheduled), 0.0)
+        u = np.where(scheduled, policy.controller.control(obs, scheduled), 0.0)[0]
+        if not math.isfinite(sum(u.tolist())):
+            raise FloatingPointError(f"{policy.name}: commands are not finite")
         t2 = time.perf_counter_ns()
-        return Decision(D[0], u[0], t2 - t1, t1 - t0, by_fallback)
+        return Decision(D[0], u, t2 - t1, t1 - t0, policy, policy.name, fallback)
+
+    def _adopt(self) -> None:
+        """The loss rates are ready: the designed policy and fallback replace the stand-ins,
+        with their scheduler memory."""
+        fut, self.pending = self.pending, None
+        try:
+            policy, fallback, error = fut.result()
+        except Exception as e:
+            policy, fallback, error = None, None, e
+        if error is not None:
+            self.loss_rates = f"failed: {(str(error).splitlines() or [repr(error)])[0][:200]}"
+            log.warning("plant %s: loss rates or design failed (%s); %s answers on", self.id,
+                        self.loss_rates, self.answering if policy is None else policy.name)
+        for new, old in ((policy, self.stand_in), (fallback, self.fallback)):
+            if new is not None and old is not None:
+                new.reset([self.rng])
+                new.scheduler.restore(0, old.scheduler.memory(0))
+        if policy is not None:
+            if self.decider is self.stand_in:
+                self.decider = policy
+            self.policy, self.stand_in = policy, None
+        if fallback is not None:
+            if self.decider is self.fallback:
+                self.decider = fallback
+            self.fallback = fallback
+        if error is None:
+            self.loss_rates = "estimated"
+            log.info("plant %s: loss rates ready; %s answers (fallback %s)", self.id,
+                     self.answering, self.fallback.name)
+        self._set_active()
 
     # ------------------------------------------------------------------ inspection
     def state(self) -> dict:
         sched = {"aoi": self.aoi[0].tolist()}
-        fallback = self.policy is None or self.by_fallback
-        active = self.fallback if fallback else self.policy
+        if self.slot is None:
+            active, name = self.policy or self.stand_in or self.fallback, self.answering
+        else:
+            active, name = self.decider, self.last_policy
         if active is not None:
             sched.update(active.scheduler.memory(0))
         return {
@@ -412,24 +607,31 @@ class PlantController:
             "x_hat": self.x_hat[0].tolist(),
             "P": self.P[0].tolist(),
             "u_prev": self.u_prev[0].tolist(),
-            "policy": FALLBACK_POLICY if fallback else self.config.policy,
-            "fallback": fallback,
+            "policy": name,
+            "fallback": name != self.config.policy,
             "last_reply": None if self.last_reply is None else json.loads(self.last_reply),
             "scheduler": sched,
         }
 
     def summary(self) -> dict:
+        """The plant as configured, and who answers now (``answering``; ``fallback`` when
+        that is not its own policy, ``fallback_reason`` why)."""
         sc = self.sc
+        reason = None if self.model is None else self.model.reason
+        if reason is None and self.policy is None:
+            reason = "loss rates not ready"
         return {
             "plant": self.id, "scenario": sc.name, "scenario_hash": sc.content_hash(),
             "policy": self.config.policy, "fallback": self.policy is None,
-            "fallback_reason": None if self.model is None else self.model.reason,
+            "fallback_reason": reason, "answering": self.answering,
+            "fallback_policy": self.fallback.name, "loss_rates": self.loss_rates,
             "slot_ms": self.slot_ms, "K": sc.K, "M": sc.M, "N": sc.N, "L": sc.L,
         }
 
     # ------------------------------------------------------------------ persistence
     def snapshot(self) -> dict:
         """Everything needed to continue after a restart (JSON-able)."""
+        own = self.policy or self.stand_in
         return {
             "version": SNAPSHOT_VERSION,
             "plant": self.id,
@@ -446,14 +648,15 @@ class PlantController:
                 else np.where(self.D_prev.any(axis=1), self.D_prev.argmax(axis=1), -1).tolist(),
                 "u_tx": self.u_prev_tx.tolist(),
                 "by_fallback": self.by_fallback,
+                "decider": "none" if self.decider is None else
+                ("fallback" if self.decider is self.fallback else "policy"),
                 "last_request": None if self.last_request is None
                 else self.last_request.model_dump(),
                 "last_reply": None if self.last_reply is None else self.last_reply.decode(),
                 "rng": self.rng.bit_generator.state,
                 "scheduler": {
-                    "policy": None if self.policy is None else self.policy.scheduler.memory(0),
-                    "fallback": None if self.fallback is None
-                    else self.fallback.scheduler.memory(0),
+                    "policy": None if own is None else own.scheduler.memory(0),
+                    "fallback": self.fallback.scheduler.memory(0),
                 },
             },
         }
@@ -476,11 +679,17 @@ class PlantController:
         self.last_request = None if lr is None else StepRequest.model_validate(lr)
         self.last_reply = None if st["last_reply"] is None else st["last_reply"].encode()
         self.last_body = None
+        self.last_policy = (None if self.last_reply is None
+                            else json.loads(self.last_reply).get("policy"))
         self.rng.bit_generator.state = st["rng"]
+        own = self.policy or self.stand_in
+        decider = st.get("decider", "fallback" if self.by_fallback else "policy")
+        self.decider = None if self.slot is None or decider == "none" else (
+            self.fallback if decider == "fallback" or own is None else own)
         mem = st["scheduler"]
-        if self.policy is not None and mem.get("policy"):
-            self.policy.scheduler.restore(0, mem["policy"])
-        if self.fallback is not None and mem.get("fallback"):
+        if own is not None and mem.get("policy"):
+            own.scheduler.restore(0, mem["policy"])
+        if mem.get("fallback"):
             self.fallback.scheduler.restore(0, mem["fallback"])
 
 
@@ -489,10 +698,11 @@ def step_batch(items) -> list:
 
     ``items`` are ``(controller, request, raw body, t_recv)``; the result of each, in
     order, is ``(reply bytes, stepped)`` or the exception :meth:`PlantController.step`
-    would have raised. Each plant's step is the one :meth:`PlantController.step` takes
-    (the actor's rows do not depend on each other); a plant named twice is stepped
-    again after the others, in order. Plants whose batched run fails decide one by
-    one, where the usual fallback applies.
+    would have raised (a 409 or 422). Each plant's step is the one
+    :meth:`PlantController.step` takes (the actor's rows do not depend on each other),
+    failures included: a stage that raises is answered by that plant's fallback. A
+    plant named twice is stepped again after the others, in order. Plants whose
+    batched run fails decide one by one, where the usual fallback applies.
     """
     results: list = [None] * len(items)
     seen: set[int] = set()
@@ -511,7 +721,7 @@ def step_batch(items) -> list:
             continue
         if isinstance(op, bytes):
             results[i] = (op, False)
-        elif isinstance(ctl.policy, GCAPolicy):
+        elif isinstance(ctl.policy, GCAPolicy) and op.errors is None:
             by_actor.setdefault(id(ctl.policy.actor), []).append((i, ctl, op))
         else:
             alone.append((i, ctl, op))
@@ -532,30 +742,34 @@ def step_batch(items) -> list:
         t0 = time.perf_counter_ns()
         try:
             a_com, a_ctrl = actor.run(obs)
+            t1 = time.perf_counter_ns()
+            kappa = knowledge(actor.knowledge, actor.sc, obs.csi)  # κ(G) of all at once
         except Exception:  # decide one by one: a failing plant falls back, the rest go on
             alone.extend(members)
             continue
-        t1 = time.perf_counter_ns()
-        kappa = knowledge(actor.knowledge, actor.sc, obs.csi)  # κ(G) of all at once
         # each plant's matching time carries its share of the batch's κ(G)
         p_ns, k_ns = t1 - t0, (time.perf_counter_ns() - t1) // len(members)
         for k, (i, ctl, op) in enumerate(members):
+            pol = ctl.policy
+            stage = "matching"
             try:
-                D, u, m_ns = ctl.policy.match(a_com[k], a_ctrl[k], op.obs.csi[0], kappa[k])
-                decided.append((i, ctl, op, Decision(D, u, p_ns, m_ns + k_ns, False)))
+                D, u, m_ns = pol.match(a_com[k], a_ctrl[k], op.obs.csi[0], kappa[k])
+                if not math.isfinite(sum(u.tolist())):
+                    stage = "policy"
+                    raise FloatingPointError("gca: commands are not finite")
+                dec = Decision(D, u, p_ns, m_ns + k_ns, pol, pol.name, False)
             except Exception as e:
-                ctl.abandon(op)
-                results[i] = e
+                ctl.metrics.fallback_events.labels("failing").inc()
+                op.errors = ctl._failed(op.errors, stage, e)
+                dec = ctl._fallback(op)
+            decided.append((i, ctl, op, dec))
     for i, ctl, op in alone:
-        try:
-            decided.append((i, ctl, op, ctl._decide(op.obs)))
-        except Exception as e:
-            ctl.abandon(op)
-            results[i] = e
+        decided.append((i, ctl, op, ctl.decide(op)))
     for i, ctl, op, dec in decided:
         try:
             results[i] = (ctl.finish(op, dec), True)
-        except Exception as e:
+        except Exception as e:  # finish answers every stage's failure; this is a bug
+            ctl.abandon(op)
             results[i] = e
     for i in again:
         ctl, req, raw, t_recv = items[i]
@@ -571,15 +785,23 @@ class Plants:
 
     def __init__(self, *, scenarios_dir: Path, models_dir: Path, model_default: str,
                  loss_rates_file: str, models: ModelStore, metrics: Metrics,
-                 slot_ms: float | None = None):
+                 slot_ms: float | None = None, calibrator: Calibrator | None = None):
         self.scenarios_dir = Path(scenarios_dir)
         self.models_dir = Path(models_dir)
         self.model_default = model_default
         self.loss_rates_path = self.models_dir / loss_rates_file
+        # then the shipped file: its entries are the shipped scenarios' (matched by content
+        # hash), wherever the operator's models live
+        self.loss_rates_paths = list(dict.fromkeys([self.loss_rates_path, SHIPPED_LOSS_RATES]))
         self.models = models
         self.metrics = metrics
         self.slot_ms = slot_ms
+        self.calibrator = calibrator or Calibrator(
+            on_done=lambda result, _s: metrics.loss_rate_estimates.labels(result).inc())
         self._scenarios: dict[str, Scenario] = {}
+        # fallbacks by (scenario hash, name, designed): their schedulers keep no memory and
+        # draw nothing, so the plants of a scenario share one
+        self._fallbacks: dict[tuple, object] = {}
         self.plants: dict[str, PlantController] = {}
         self.on_step = None  # callback(controller) after each stepped slot
 
@@ -620,12 +842,21 @@ class Plants:
         return sc
 
     def build(self, plant_id: str, config: PlantConfig, model_path: Path | None = None):
+        """A controller for ``config``; raises BadInputError (→ 422) for a config that
+        cannot run. Loss rates that are neither stored nor estimated yet are estimated in
+        the background; until then the stand-ins answer (:class:`PlantController`)."""
         sc = self.scenario(config.scenario)
         model = None
-        policy = None
+        policy = stand_in = None
         if config.policy == "oracle":
             raise BadInputError("policy", "'oracle' is the no-contention floor, not a deployable "
                            "policy")
+        entry = next((e for e in map(functools.partial(read_calibration, scenario=sc),
+                                     self.loss_rates_paths) if e is not None), None)
+        stored = entry.get("rates") if entry is not None else None
+        stored = stored if isinstance(stored, dict) else {}
+        rates = {**self.calibrator.known(sc), **stored}
+        need: set[str] = set()
         if config.policy == "gca":
             if config.model is not None:
                 if not _NAME.match(config.model):
@@ -640,14 +871,55 @@ class Plants:
         else:
             if config.model is not None:
                 raise BadInputError("model", f"policy '{config.policy}' takes no model")
+            own = rates_scheduler(config.policy)
             try:
-                policy = build_policy(config.policy, sc, read_loss_rates(self.loss_rates_path,
-                                                                          sc))
+                if own is None or own in rates or own not in LOSS_AWARE_SCHEDULERS:
+                    policy = build_policy(config.policy, sc, rates)
+                else:
+                    stand_in = interim_policy(config.policy, sc)
+                    need.add(own)
             except PolicyError as e:
                 raise BadInputError("policy", str(e)) from None
+        fb_name = fallback_name(entry)
+        fb_rates = rates_scheduler(fb_name)
+        fallback = self._fallback(sc, fb_name, rates, fb_rates in rates)
+        if fb_rates not in rates:
+            need.add(fb_rates)
+        pending = None
+        if need:
+            pending = self.calibrator.submit(
+                functools.partial(self._designed, sc, config.policy, stand_in is not None,
+                                  fb_name, rates, sorted(need)))
+            status = "estimating"
+        elif stored and all(s in stored for s in (rates_scheduler(config.policy), fb_rates)
+                            if s is not None):
+            status = "stored"
+        else:
+            status = "estimated"
         slot_ms = config.slot_ms or self.slot_ms or sc.slot_ms
         return PlantController(plant_id, config, sc, policy=policy, model=model,
-                               slot_ms=slot_ms, metrics=self.metrics)
+                               slot_ms=slot_ms, metrics=self.metrics, fallback=fallback,
+                               stand_in=stand_in, pending=pending, loss_rates=status)
+
+    def _fallback(self, sc: Scenario, name: str, rates: dict, designed: bool):
+        key = (sc.content_hash(), name, designed)
+        fb = self._fallbacks.get(key)
+        if fb is None:
+            fb = self._fallbacks[key] = fallback_policy(sc, name, rates if designed else None)
+        return fb
+
+    def _designed(self, sc: Scenario, name: str, own: bool, fb_name: str, rates: dict,
+                  need: list):
+        """The background job of a plant: the missing loss rates, then its policy (when
+        ``own``) and its fallback designed with them."""
+        rates = {**rates, **{s: self.calibrator.rates(sc, s) for s in need}}
+        policy, error = None, None
+        if own:
+            try:
+                policy = build_policy(name, sc, rates)
+            except PolicyError as e:  # not converged: the stand-in answers on
+                error = e
+        return policy, fallback_policy(sc, fb_name, rates), error
 
     def put(self, plant_id: str, config: PlantConfig, model_path: Path | None = None):
         ctl = self.build(plant_id, config, model_path)

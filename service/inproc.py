@@ -31,6 +31,12 @@ class InprocService:
         """PUT /v1/plants/{plant_id}; raises BadInputError or pydantic.ValidationError."""
         return self.plants.put(plant_id, PlantConfig.model_validate(spec)).summary()
 
+    def wait_ready(self, plant_id: str, timeout: float | None = None) -> bool:
+        """Wait until the plant's loss rates (estimated in the background for a scenario
+        without stored ones) are ready and its own policy answers; False on timeout. A
+        run that waits before its first step is reproducible from its seed."""
+        return self.plants.get(plant_id).wait_ready(timeout)
+
     def reset(self, plant_id: str) -> None:
         self.plants.get(plant_id).reset()
 

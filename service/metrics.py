@@ -107,6 +107,15 @@ class Metrics:
             "wncs_fallback_active", "1 while the plant answers with the fallback", ["plant"],
             registry=r,
         )
+        self.step_errors = Counter(
+            "wncs_step_errors_total", "Step stages that raised; the slot was answered by the "
+            "fallback (stage: estimator, observe, policy, matching, reply, fallback)",
+            ["plant", "stage"], registry=r,
+        )
+        self.loss_rate_estimates = Counter(
+            "wncs_loss_rate_estimates_total", "Background loss-rate estimations finished",
+            ["result"], registry=r,
+        )
         self.zenoh_dropped = Counter(
             "wncs_zenoh_dropped_total", "zenoh messages dropped", ["plant", "reason"],
             registry=r,
@@ -130,7 +139,7 @@ class Metrics:
         self.times.plants.pop(plant_id, None)
         for m in (self.replays, self.conflicts, self.rejected, self.missed,
                   self.deadline_misses, self.fallback_steps, self.fallback_active,
-                  self.zenoh_dropped):
+                  self.step_errors, self.zenoh_dropped):
             m.remove_by_labels({"plant": plant_id})
 
     def plant(self, plant_id: str):

@@ -1,11 +1,18 @@
-"""Policy runtime: the GCA actor on onnxruntime, with the baseline fallback.
+"""Policy runtime: the GCA actor on onnxruntime, the fallback, and the loss rates.
 
 ``gca`` runs the exported actor (SPEC §3 interface) and turns its output into an
 assignment outside the graph: weights ``a_com ⊙ κ(G)`` in float64, MBGM
 (:func:`wncs.matching.assign`, pairs with weight ≤ 1e-6 dropped), and the
 commands ``a_ctrl`` for the scheduled actuators only. When the model is
 missing, corrupt, built for another scenario or raises, the plant answers with
-``csi_greedy+lqr`` and says so (``fallback: true``); the service keeps serving.
+its scenario's fallback and says so (``fallback: true``); the service keeps serving.
+
+The fallback is the best policy that needs no model, as the evaluation measured it:
+the ``fallback`` entry stored beside the scenario's loss rates (``python -m sim
+loss-rates`` writes both), else :data:`FALLBACK_POLICY`. Loss rates that are not
+stored (a new or inline scenario) are estimated here, in the background
+(:class:`Calibrator`); until they are ready a loss-aware policy answers as its
+design for no losses (:func:`interim_policy`).
 
 This module must not import torch or the simulator.
 """
@@ -16,22 +23,41 @@ import hashlib
 import json
 import logging
 import math
+import queue
 import threading
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from wncs import calibration
+from wncs.calibration import DEFAULT_FALLBACK, FALLBACKS
+from wncs.lqr import SubsetGain, dlqr
 from wncs.mappings import KNOWLEDGE, knowledge
 from wncs.matching import DROP_BELOW, assign
 from wncs.modelmeta import ModelMismatchError, check_model_metadata
-from wncs.policies import Observation, make_policy
+from wncs.policies import (
+    REFERENCE,
+    Observation,
+    Policy,
+    PolicyError,
+    SubsetController,
+    ValueOfInformation,
+    make_policy,
+    make_scheduler,
+)
 from wncs.scenario import Scenario
 
 log = logging.getLogger("service.runtime")
 
-FALLBACK_POLICY = "csi_greedy+lqr"
+FALLBACK_POLICY = DEFAULT_FALLBACK
+"""The fallback of a scenario whose evaluation chose none (one nobody has measured)."""
+SAFE_POLICY = "none"
+"""The name of the last-resort decision: nothing scheduled, no commands."""
+INTERIM = "[E=0]"
+"""Suffix of a schedule-aware policy designed for no losses (its loss rates pending)."""
 REQUIRED_INPUTS = ("x_hat", "P", "u_prev", "csi")
 OPTIONAL_INPUTS = ("aoi",)
 OUTPUTS = ("a_com", "a_ctrl")
@@ -49,12 +75,12 @@ class ModelUnavailableError(RuntimeError):
 # --------------------------------------------------------------------------- loss rates
 
 
-def read_loss_rates(path: Path, scenario: Scenario) -> dict | None:
-    """Stored actuator loss rates ``{scheduler: [E_0..E_{N−1}]}`` for this scenario.
+def read_calibration(path: Path, scenario: Scenario) -> dict | None:
+    """The stored entry of this scenario: ``{scenario_hash, seed, episodes, rates,
+    fallback}``.
 
-    The file maps scenario names to ``{scenario_hash, seed, episodes, rates}``; an
-    entry counts only when its hash is the scenario's content hash (rates
-    estimated for another plant are not reused).
+    The file maps scenario names to entries; an entry counts only when its hash is
+    the scenario's content hash (rates estimated for another plant are not reused).
     """
     try:
         data = json.loads(Path(path).read_text())
@@ -66,9 +92,127 @@ def read_loss_rates(path: Path, scenario: Scenario) -> dict | None:
     entries = [data.get(scenario.name)] + [v for k, v in data.items() if k != scenario.name]
     for entry in entries:
         if isinstance(entry, dict) and entry.get("scenario_hash") == h:
-            rates = entry.get("rates")
-            return rates if isinstance(rates, dict) else None
+            return entry
     return None
+
+
+def read_loss_rates(path: Path, scenario: Scenario) -> dict | None:
+    """Stored actuator loss rates ``{scheduler: [E_0..E_{N−1}]}`` for this scenario."""
+    entry = read_calibration(path, scenario)
+    rates = None if entry is None else entry.get("rates")
+    return rates if isinstance(rates, dict) else None
+
+
+def fallback_name(entry: dict | None) -> str:
+    """The fallback the stored entry names (``fallback.policy``), else :data:`FALLBACK_POLICY`."""
+    fb = entry.get("fallback") if isinstance(entry, dict) else None
+    name = fb.get("policy") if isinstance(fb, dict) else None
+    return name if name in FALLBACKS else FALLBACK_POLICY
+
+
+def rates_scheduler(name: str) -> str | None:
+    """The scheduler whose loss rates policy ``name`` is designed with (None: needs none).
+
+    ``X+modified_lqr`` uses X's; the schedule-aware references use sa_aoi's (SPEC §3).
+    """
+    sched, _, ctrl = name.partition("+")
+    if ctrl == "modified_lqr":
+        return sched
+    if ctrl == "sa_lqr":
+        return "sa_aoi"
+    return None
+
+
+def interim_policy(name: str, scenario: Scenario) -> Policy:
+    """What a loss-aware policy runs while its loss rates are estimated: its design for
+    E = 0. ``X+modified_lqr`` is then ``X+lqr`` (the recursion from E = 0 is the DARE);
+    a schedule-aware reference keeps its scheduler and takes the subset gain of the DARE
+    S, named ``<name>[E=0]``. Raises PolicyError for a name :func:`make_policy` refuses.
+    """
+    sched, _, ctrl = name.partition("+")
+    if ctrl == "modified_lqr":
+        return make_policy(f"{sched}+lqr", scenario)
+    if name not in REFERENCE or ctrl != "sa_lqr":
+        return make_policy(name, scenario)  # raises with make_policy's own reason
+    sc = scenario
+    _, S = dlqr(sc.A, sc.B, sc.Q, sc.R, sc.beta)
+    scheduler = ValueOfInformation(sc, S) if sched == "voi" else make_scheduler(sched, sc)
+    gain = SubsetGain(sc.A, sc.B, sc.R, S, sc.beta)
+    return Policy(name + INTERIM, sc, scheduler, SubsetController(gain),
+                  info={"loss_rates": [0.0] * sc.N})
+
+
+class Calibrator:
+    """Loss rates the service estimates itself, for scenarios with none stored.
+
+    :func:`wncs.calibration.loss_rates` on the calibration streams of
+    :data:`wncs.calibration.SEED`, as ``python -m sim loss-rates`` stores them (so a
+    shipped scenario gets the stored numbers again). Jobs run one at a time on a
+    daemon thread, in small steps with a pause between them: a step of the
+    estimation holds the interpreter lock for well under a millisecond, so the
+    event loop's slots wait for it at most that long
+    (``benchmarks/calibration_load.py``). Each (scenario, scheduler) is estimated
+    once per process.
+    """
+
+    GROUP = 5  # episodes per step
+    PAUSE_S = 5e-5  # between steps: the lock goes to whichever thread waits for it
+
+    def __init__(self, seed: int = calibration.SEED, episodes: int = calibration.EPISODES,
+                 on_done=None):
+        self.seed = seed
+        self.episodes = episodes
+        self.on_done = on_done  # callback(result: "ok" | "failed", seconds)
+        self._rates: dict[tuple[str, str], list] = {}
+        self._lock = threading.Lock()
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+
+    def known(self, scenario: Scenario) -> dict:
+        """The rates estimated so far for this scenario ``{scheduler: E}``."""
+        h = scenario.content_hash()
+        with self._lock:
+            return {s: E for (hh, s), E in self._rates.items() if hh == h}
+
+    def rates(self, scenario: Scenario, scheduler: str) -> list:
+        """E of ``scheduler`` (estimated now unless known): call it from a job."""
+        key = (scenario.content_hash(), scheduler)
+        with self._lock:
+            E = self._rates.get(key)
+        if E is None:
+            pause = self.PAUSE_S
+            E = calibration.loss_rates(scenario, scheduler, self.seed, self.episodes,
+                                       group=self.GROUP,
+                                       between=lambda: time.sleep(pause)).tolist()
+            with self._lock:
+                self._rates[key] = E
+        return E
+
+    def submit(self, fn) -> Future:
+        """Run ``fn()`` on the worker thread; its result or exception in the future."""
+        fut: Future = Future()
+        self._jobs.put((fn, fut))
+        with self._lock:
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._work, name="loss-rates",
+                                                daemon=True)
+                self._thread.start()
+        return fut
+
+    def _work(self) -> None:
+        while True:
+            fn, fut = self._jobs.get()
+            if not fut.set_running_or_notify_cancel():
+                continue
+            t0 = time.perf_counter()
+            try:
+                fut.set_result(fn())
+                result = "ok"
+            except BaseException as e:  # the future carries it to the plant
+                fut.set_exception(e)
+                result = "failed"
+            if self.on_done is not None:
+                self.on_done(result, time.perf_counter() - t0)
 
 
 # --------------------------------------------------------------------------- the actor
@@ -322,8 +466,8 @@ class ModelStore:
                          scenario.name, st.actor.knowledge)
             except ModelUnavailableError as e:
                 st.reason, st.message = e.reason, str(e)
-                log.warning("model unavailable (%s): %s; plants fall back to %s",
-                            e.reason, e, FALLBACK_POLICY)
+                log.warning("model unavailable (%s): %s; plants answer with their "
+                            "fallback", e.reason, e)
                 if self.on_unavailable is not None:
                     self.on_unavailable(e.reason)
             self._cache[key] = st
@@ -338,5 +482,14 @@ def build_policy(name: str, scenario: Scenario, loss_rates: dict | None):
     return make_policy(name, scenario, loss_rates)
 
 
-def fallback_policy(scenario: Scenario):
-    return make_policy(FALLBACK_POLICY, scenario)
+def fallback_policy(scenario: Scenario, name: str = FALLBACK_POLICY,
+                    loss_rates: dict | None = None):
+    """The fallback ``name`` designed with ``loss_rates``; its E = 0 design
+    (:func:`interim_policy`) when they lack sa_aoi's."""
+    if loss_rates and rates_scheduler(name) in loss_rates:
+        try:
+            return make_policy(name, scenario, loss_rates)
+        except PolicyError as e:  # not converged: the E = 0 design still runs
+            log.warning("fallback %s for scenario %s: %s; its E = 0 design answers",
+                        name, scenario.name, e)
+    return interim_policy(name, scenario)

@@ -1,9 +1,13 @@
-"""Offline calibration: actuator loss rates for loss-aware controllers, and the shipped scenarios.
+"""Offline calibration: actuator loss rates for loss-aware controllers, each scenario's
+fallback, and the shipped scenarios.
 
 Loss rates E_n = 1 − (fraction of slots in which actuator n was scheduled and
 decoded) under a scheduler, estimated on the CALIBRATION stream purpose (never
-the evaluation or training seeds), stored in ``models/loss_rates.json`` and
-never updated online.
+the evaluation or training seeds) by :func:`wncs.calibration.loss_rates`, stored
+in ``models/loss_rates.json`` and never updated online. Beside them, the
+scenario's ``fallback``: the candidate of :data:`wncs.calibration.FALLBACKS` with
+the lowest J under the SPEC §2 evaluation (the tables' protocol: 100 EVAL
+episodes of seed 0), which the service answers with when a plant's policy cannot.
 """
 
 from __future__ import annotations
@@ -13,15 +17,16 @@ from pathlib import Path
 
 import numpy as np
 
-from wncs.lqr import dlqr
-from wncs.policies import LOSS_AWARE_SCHEDULERS, LinearController, Policy, make_scheduler
+from wncs import calibration
+from wncs.policies import LOSS_AWARE_SCHEDULERS
 from wncs.scenario import Scenario, generate, save
 
-from .env import CALIBRATION, BatchedEnv, run_policy
+from .env import CALIBRATION
 from .paths import LOSS_RATES, SCENARIOS
 
-CALIBRATION_SEED = 7
-CALIBRATION_EPISODES = 50
+CALIBRATION_SEED = calibration.SEED
+CALIBRATION_EPISODES = calibration.EPISODES
+FALLBACK_EPISODES, FALLBACK_SEED = 100, 0  # the SPEC §2 evaluation of the tables
 
 # SPEC §2 calibration, chosen once for all scales (docs/results/calibration.md).
 BAD_BIAS = 1.5
@@ -33,22 +38,35 @@ SCENARIO_SEED = 2026
 
 def estimate_loss_rates(scenario: Scenario, scheduler: str, seed: int = CALIBRATION_SEED,
                         episodes: int = CALIBRATION_EPISODES) -> np.ndarray:
-    """E (N,) of a scheduler: none of the schedulers looks at the state, so the
-    controller used while estimating (LQR) does not change the deliveries."""
-    F, _ = dlqr(scenario.A, scenario.B, scenario.Q, scenario.R, scenario.beta)
-    policy = Policy(scheduler, scenario, make_scheduler(scheduler, scenario), LinearController(F))
-    env = BatchedEnv(scenario, episodes)
-    out = run_policy(env, policy, seed, purpose=CALIBRATION)
-    acked = out["delivered"][:, :, scenario.M :]  # (T, B, N)
-    return 1.0 - acked.mean(axis=(0, 1))
+    """E (N,) of a scheduler on the calibration streams (:func:`wncs.calibration.loss_rates`:
+    none of the schedulers looks at the state, so the radio alone decides the deliveries)."""
+    return calibration.loss_rates(scenario, scheduler, seed, episodes, purpose=CALIBRATION)
+
+
+def choose_fallback(scenario: Scenario, rates: dict, episodes: int = FALLBACK_EPISODES,
+                    seed: int = FALLBACK_SEED) -> dict:
+    """The candidate fallback with the lowest J (SPEC §2 evaluation), with every
+    candidate's J and standard error; a candidate whose design does not converge
+    is left out."""
+    from .evaluate import evaluate
+
+    J, J_se = {}, {}
+    for name in calibration.FALLBACKS:
+        row = evaluate(scenario, name, episodes, seed, rates)
+        if row.get("J") is not None:
+            J[name], J_se[name] = row["J"], row["J_se"]
+    best = min(J, key=J.get) if J else calibration.DEFAULT_FALLBACK
+    return {"policy": best, "J": J, "J_se": J_se, "episodes": episodes, "seed": seed}
 
 
 def loss_rates_entry(scenario: Scenario) -> dict:
+    rates = {s: estimate_loss_rates(scenario, s).tolist() for s in LOSS_AWARE_SCHEDULERS}
     return {
         "scenario_hash": scenario.content_hash(),
         "seed": CALIBRATION_SEED,
         "episodes": CALIBRATION_EPISODES,
-        "rates": {s: estimate_loss_rates(scenario, s).tolist() for s in LOSS_AWARE_SCHEDULERS},
+        "rates": rates,
+        "fallback": choose_fallback(scenario, rates),
     }
 
 

@@ -284,7 +284,8 @@ def test_health_ready_metrics_and_model(tmp_path):
         m = c.get("/v1/model").json()
         assert m["loaded"] is False and m["fallback"] is True and "not found" in m["reason"]
         rep = step(c, {"slot": 0, "csi": csi_rows(np.random.default_rng(9), D, L)}).json()
-        assert rep["policy"] == "csi_greedy+lqr" and rep["fallback"] is True
+        # the scenario's stored fallback (models/loss_rates.json)
+        assert rep["policy"] == "voi+sa_lqr" and rep["fallback"] is True
         text = c.get("/metrics").text
         for name in ("wncs_steps_total{plant=\"default\"} 1.0",
                      "wncs_fallback_steps_total{plant=\"default\"} 1.0",
@@ -423,7 +424,7 @@ def test_reply_writer_equals_json_dumps():
     want = {
         "slot": 17, "sensor_channels": sens, "actuator_channels": acts,
         "commands": [{"actuator": 1, "u": 0.0}, {"actuator": 3, "u": 123456.789}],
-        "policy": "sa_aoi+sa_lqr", "fallback": False,
+        "policy": "sa_aoi+sa_lqr", "fallback": False, "diverged": False,
         "estimate": {"state_cost": 3.1, "estimation_cost": 5.2e-17},
         "timing_us": {"estimator": 41, "policy": 25, "matching": 9, "total": 90},
         "deadline_met": True, "missed_slots": 2,
@@ -431,30 +432,31 @@ def test_reply_writer_equals_json_dumps():
     assert body == json.dumps(want, separators=(",", ":")).encode()
 
 
-def test_unexpected_error_leaves_state_unchanged():
+def test_failing_scheduler_is_answered_by_the_fallback():
+    """A policy that raises does not stop the plant (SPEC §5 failure model): the fallback
+    answers the slot (counted), the answered slot replays, and the next slot is the
+    plant's own policy again."""
     app = make_app(policy="persistent+lqr", seed=4)
-    with TestClient(app, raise_server_exceptions=False) as c:
+    with TestClient(app) as c:
         rng = np.random.default_rng(15)
         rep = step(c, {"slot": 0, "csi": csi_rows(rng, D, L)}).json()
         meas, acks = outcome(rep)
         body = {"slot": 1, "csi": csi_rows(rng, D, L), "measurements": meas, "acks": acks}
-        before = state(c)
         sched = c.app.state.svc.plants.get("default").policy.scheduler
         real = sched.schedule
         sched.schedule = lambda obs: (_ for _ in ()).throw(RuntimeError("boom"))
         r = step(c, body)
-        assert r.status_code == 500 and r.json() == {"detail": "internal error"}
-        assert state(c) == before
+        assert r.status_code == 200 and r.json()["fallback"] is True
+        assert r.json()["policy"] == "voi+sa_lqr"
+        assert step(c, body).content == r.content  # the answered slot replays
         sched.schedule = real
-        again = step(c, body)
-        assert again.status_code == 200
-    with TestClient(make_app(policy="persistent+lqr", seed=4)) as ref:
-        rng = np.random.default_rng(15)
-        step(ref, {"slot": 0, "csi": csi_rows(rng, D, L)})
-        want = step(ref, body).json()
-    strip = ("timing_us", "deadline_met")
-    assert {k: v for k, v in again.json().items() if k not in strip} == {
-        k: v for k, v in want.items() if k not in strip}
+        meas, acks = outcome(r.json())
+        nxt = step(c, {"slot": 2, "csi": csi_rows(rng, D, L), "measurements": meas,
+                       "acks": acks})
+        assert nxt.status_code == 200
+        assert nxt.json()["policy"] == "persistent+lqr" and nxt.json()["fallback"] is False
+        assert 'wncs_step_errors_total{plant="default",stage="matching"} 1.0' in \
+            c.get("/metrics").text
 
 
 def test_split_equals_wncs_split():

@@ -108,7 +108,7 @@ def test_batch_with_failing_actor_falls_back_per_plant(monkeypatch):
         rep = json.loads(body)
         assert stepped
         assert rep["fallback"] is (POLICIES[i] == "gca")
-        assert rep["policy"] == ("csi_greedy+lqr" if POLICIES[i] == "gca" else POLICIES[i])
+        assert rep["policy"] == ("voi+sa_lqr" if POLICIES[i] == "gca" else POLICIES[i])
 
 
 @pytest.mark.parametrize("batch", [True, False])

@@ -1,0 +1,350 @@
+"""Field property tests: random traffic as the field makes it, through the in-process service.
+
+Hypothesis draws a run of field events for a plant at 5×5×5 and 20×20×20, for every
+deployable policy: outages (slots stepped with no packets at all, or with no sensor
+packets while the actuators acknowledge), gaps in the slot numbers, loss bursts,
+replays of the same body, conflicting bodies and older slots (409), duplicates and
+malformed items (422). The plant must answer every slot without an exception other
+than the documented 4xx ones, with no non-finite number in any reply or state, leave
+its state unchanged on a refusal, count no step error, and after every outage come
+back to the estimation cost Tr(QP) of an undisturbed plant of the same policy (within
+3 s of slots at 10 ms).
+
+The radio is a stand-in of the test: CSI drawn per slot over the shipped gain levels,
+a scheduled packet gets through when its channel's gain is at least 1e-7 (SPEC §2:
+success probability 1 in float64) unless a loss burst drops it; the true plant
+x(t+1) = clip(A x + B u_rx + w) gives the measurements. The recovery slots use the
+same draws (common random numbers) for the disturbed and the undisturbed plant.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, Phase, given, note, settings
+from hypothesis import strategies as st
+from prometheus_client import generate_latest
+from pydantic import ValidationError
+
+from service.config import PACKAGE_ROOT
+from service.errors import BadInputError, SlotConflictError
+from service.inproc import InprocService
+from service.runtime import read_loss_rates
+from wncs.policies import BENCHMARKS, PolicyError, make_policy
+from wncs.scenario import load
+
+ROOT = PACKAGE_ROOT
+SHIPPED = sorted(p.stem for p in (ROOT / "scenarios").glob("*.json"))
+REFUSED = (BadInputError, SlotConflictError, ValidationError)  # 422, 409, 422
+GOOD_GAIN = 1e-7  # gains ≥ 1e-7 decode with probability 1 in float64 (SPEC §2)
+WARMUP = 50  # slots of normal traffic before the field happens
+# after a disturbance the plant has RECOVERY slots (3 s at 10 ms) to bring its median Tr(QP)
+# over SPAN slots within RECOVERED× that of an undisturbed plant over the same slots
+RECOVERY, SPAN, RECOVERED = 300, 50, 2.0
+FAST_SCALES = ("L5-N5-M5", "L20-N20-M20")  # the other shipped scales run with the slow tests
+
+
+@functools.cache
+def scenario(name):
+    return load(ROOT / "scenarios" / f"{name}.json")
+
+
+@functools.cache
+def deployable(name) -> list[str]:
+    """The baselines and references whose design converges for the scenario with its
+    stored loss rates (persistent+modified_lqr does not at any shipped scale), and gca."""
+    sc = scenario(name)
+    rates = read_loss_rates(ROOT / "models/loss_rates.json", sc)
+    out = []
+    for p in [*BENCHMARKS, "sa_aoi+sa_lqr", "voi+sa_lqr", "alt_aoi+sa_lqr"]:
+        try:
+            make_policy(p, sc, rates)
+            out.append(p)
+        except PolicyError:
+            pass
+    return [*out, "gca"]
+
+
+def _finite(obj) -> bool:
+    if isinstance(obj, float):
+        return math.isfinite(obj)
+    if isinstance(obj, dict):
+        return all(_finite(v) for v in obj.values())
+    if isinstance(obj, list | tuple):
+        return all(_finite(v) for v in obj)
+    return True
+
+
+def step_errors(svc) -> dict:
+    text = generate_latest(svc.metrics.registry).decode()
+    return {line.rsplit(" ", 1)[0]: float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+            if line.startswith("wncs_step_errors_total{")}
+
+
+class Field:
+    """One plant driven through :class:`InprocService` by a stand-in radio and true plant."""
+
+    def __init__(self, svc: InprocService, pid: str, name: str, policy: str, seed: int):
+        self.svc, self.pid = svc, pid
+        self.sc = sc = scenario(name)
+        svc.create(pid, {"scenario": name, "policy": policy, "seed": seed})
+        self.rng = np.random.default_rng(seed)
+        self.Lw, self.Lv = np.linalg.cholesky(sc.W), np.linalg.cholesky(sc.V)
+        self.x = np.zeros(sc.K)
+        self.slot = -1  # the last answered slot
+        self.rep = self.G = self.body = None
+        self.est_costs: list[float] = []
+
+    def _draws(self, rng):
+        sc = self.sc
+        return (10.0 ** rng.integers(-10, 0, (sc.D, sc.L)), rng.random(sc.D),
+                rng.standard_normal(sc.K), rng.standard_normal(sc.M))
+
+    def next_body(self, rng=None, p_loss=0.0, sensors=True, acks=True, gap=0):
+        """The request of the next slot (and the true plant's move through the last one)."""
+        sc = self.sc
+        rng = self.rng if rng is None else rng
+        csi, u_pk, w, v = self._draws(rng)
+        meas, acked, u_rx = [], [], np.zeros(sc.N)
+        if self.rep is not None and gap == 0:
+            y = sc.C @ self.x + self.Lv @ v
+            for m, ch in enumerate(self.rep["sensor_channels"]):
+                if (ch is not None and sensors and self.G[m, ch] >= GOOD_GAIN
+                        and u_pk[m] >= p_loss):
+                    meas.append({"sensor": m, "value": float(y[m])})
+            cmds = {c["actuator"]: c["u"] for c in self.rep["commands"]}
+            for n, ch in enumerate(self.rep["actuator_channels"]):
+                if (ch is not None and acks and self.G[sc.M + n, ch] >= GOOD_GAIN
+                        and u_pk[sc.M + n] >= p_loss):
+                    acked.append(n)
+                    u_rx[n] = cmds.get(n, 0.0)
+        body = {"slot": self.slot + 1 + gap, "csi": csi.tolist(), "measurements": meas,
+                "acks": acked}
+        return body, csi, (u_rx, w, gap)
+
+    def _move(self, move):
+        """x(t+1) = clip(A x + B u_rx + w), then the lost slots of a gap with u_rx = 0."""
+        sc = self.sc
+        u_rx, w, gap = move
+        if self.rep is not None:
+            self.x = np.clip(sc.A @ self.x + sc.B @ u_rx + self.Lw @ w, -sc.x_max, sc.x_max)
+            for _ in range(gap):
+                w = self.rng.standard_normal(sc.K)
+                self.x = np.clip(sc.A @ self.x + self.Lw @ w, -sc.x_max, sc.x_max)
+
+    def step(self, **kw):
+        body, csi, move = self.next_body(**kw)
+        rep = self.svc.step(self.pid, body)
+        assert rep["slot"] == body["slot"] and rep["missed_slots"] == kw.get("gap", 0)
+        assert _finite(rep), rep
+        assert rep["estimate"]["estimation_cost"] >= 0.0, rep  # Tr(QP) of a PSD P
+        self._move(move)
+        self.rep, self.G, self.body, self.slot = rep, csi, body, body["slot"]
+        self.est_costs.append(rep["estimate"]["estimation_cost"])
+        return rep
+
+    def state(self) -> str:
+        """The plant's state (JSON), checked: finite, P symmetric positive semi-definite."""
+        st_ = self.svc.state(self.pid)
+        assert _finite(st_)
+        P = np.asarray(st_["P"])
+        np.testing.assert_allclose(P, P.T, rtol=1e-12, atol=0.0)
+        ev = np.linalg.eigvalsh(P)
+        assert ev.min() >= -1e-9 * max(1.0, abs(ev).max()), f"P not PSD: eigenvalues {ev}"
+        return json.dumps(st_, sort_keys=True)
+
+    def refused(self, body) -> None:
+        """A request that must be refused (409 or 422) and leave the plant as it was."""
+        before = self.state()
+        with pytest.raises(REFUSED):
+            self.svc.step(self.pid, body)
+        assert self.state() == before
+
+    def recovery(self, phase_seed: int, stop=None) -> list[float]:
+        """Up to RECOVERY slots of normal traffic on draws of their own (the same for every
+        plant: common random numbers); Tr(QP) of each. ``stop(costs)`` ends it early."""
+        costs = []
+        for k in range(RECOVERY):
+            costs.append(self.step(rng=np.random.default_rng([phase_seed, k]))
+                         ["estimate"]["estimation_cost"])
+            if stop is not None and stop(costs):
+                break
+        return costs
+
+
+@functools.cache
+def undisturbed(name: str, policy: str, phase_seed: int) -> tuple:
+    """Tr(QP) of a plant that saw no disturbance, over the recovery draws (after a warm-up)."""
+    f = Field(InprocService(), "ref", name, policy, 0)
+    for _ in range(WARMUP):
+        f.step()
+    return tuple(f.recovery(phase_seed))
+
+
+def assert_recovered(f: Field, name: str, policy: str, phase_seed: int = 99) -> None:
+    """Within RECOVERY slots the median Tr(QP) over the last SPAN slots comes within
+    RECOVERED× that of the undisturbed plant over the same slots (same draws)."""
+    ref = np.asarray(undisturbed(name, policy, phase_seed))
+
+    def back(costs):
+        k = len(costs)
+        return k >= SPAN and np.median(costs[-SPAN:]) <= RECOVERED * np.median(ref[k - SPAN:k])
+
+    costs = f.recovery(phase_seed, back)
+    assert back(costs), (
+        f"{policy} at {name}: median Tr(QP) {np.median(costs[-SPAN:]):.4g} over the last "
+        f"{SPAN} of {RECOVERY} slots after the disturbance, against "
+        f"{np.median(ref[-SPAN:]):.4g} undisturbed (same draws)")
+
+
+# --------------------------------------------------------------------------- events
+
+
+def run_events(f: Field, events) -> None:
+    sc = f.sc
+    for ev in events:
+        kind = ev[0]
+        if kind == "normal":
+            for _ in range(ev[1]):
+                f.step()
+        elif kind == "burst":  # each scheduled packet lost with probability p
+            for _ in range(ev[1]):
+                f.step(p_loss=ev[2])
+        elif kind == "silent":  # slots stepped with no measurements and no ACKs
+            for _ in range(ev[1]):
+                f.step(sensors=False, acks=False)
+        elif kind == "sensor_outage":  # no sensor packets, actuators acknowledged
+            for _ in range(ev[1]):
+                f.step(sensors=False)
+        elif kind == "gap":  # slot numbers jump: the lost slots are propagated
+            f.step(gap=ev[1])
+        elif kind == "replay":
+            before = f.state()
+            assert f.svc.step(f.pid, f.body) == f.rep
+            assert f.state() == before
+        elif kind == "conflict":  # the same slot with another body
+            body, _, _ = f.next_body()
+            f.refused({**body, "slot": f.slot})
+        elif kind == "older":
+            body, _, _ = f.next_body()
+            f.refused({**body, "slot": f.slot - 1})
+        elif kind == "bad":
+            body, _, _ = f.next_body()
+            bad = malformed(ev[1], body, f.rep, sc)
+            f.refused(bad)
+        else:
+            raise AssertionError(kind)
+        f.state()  # finite after every event
+
+
+def malformed(kind: str, body: dict, rep: dict, sc) -> dict:
+    b = json.loads(json.dumps(body))
+    scheduled_s = [m for m, c in enumerate(rep["sensor_channels"]) if c is not None]
+    idle_s = [m for m, c in enumerate(rep["sensor_channels"]) if c is None]
+    idle_a = [n for n, c in enumerate(rep["actuator_channels"]) if c is None]
+    scheduled_a = [n for n, c in enumerate(rep["actuator_channels"]) if c is not None]
+    if kind == "dup_sensor" and scheduled_s:
+        m = scheduled_s[0]
+        b["measurements"] = [{"sensor": m, "value": 0.5}, {"sensor": m, "value": 0.5}]
+    elif kind == "dup_ack" and scheduled_a:
+        b["acks"] = [scheduled_a[0], scheduled_a[0]]
+    elif kind == "unscheduled_sensor" and idle_s:
+        b["measurements"] = [{"sensor": idle_s[0], "value": 0.5}]
+    elif kind == "unscheduled_ack" and idle_a:
+        b["acks"] = [idle_a[0]]
+    elif kind == "sensor_range":
+        b["measurements"] = [{"sensor": sc.M, "value": 0.5}]
+    elif kind == "ack_range":
+        b["acks"] = [sc.N]
+    elif kind == "csi_cols":
+        b["csi"] = [row[:-1] for row in b["csi"]]
+    elif kind == "gain_zero":
+        b["csi"][sc.D - 1][0] = 0.0
+    elif kind == "nan":
+        b["measurements"] = [{"sensor": 0, "value": float("nan")}]
+    elif kind == "unknown_field":
+        b["colour"] = "red"
+    else:  # csi_rows, and the kinds above when nothing fits them
+        b["csi"] = b["csi"][:-1]
+    return b
+
+
+BAD = ["dup_sensor", "dup_ack", "unscheduled_sensor", "unscheduled_ack", "sensor_range",
+       "ack_range", "csi_rows", "csi_cols", "gain_zero", "nan", "unknown_field"]
+
+
+def events(outage_max: int, n_max: int):
+    outage = st.integers(0, outage_max)
+    event = st.one_of(
+        st.tuples(st.just("normal"), st.integers(1, 30)),
+        st.tuples(st.just("burst"), st.integers(1, 60), st.floats(0.3, 1.0)),
+        st.tuples(st.just("silent"), outage),
+        st.tuples(st.just("sensor_outage"), outage),
+        st.tuples(st.just("gap"), st.integers(0, 10_000)),
+        st.tuples(st.just("replay")),
+        st.tuples(st.just("conflict")),
+        st.tuples(st.just("older")),
+        st.tuples(st.just("bad"), st.sampled_from(BAD)),
+    )
+    return st.lists(event, min_size=1, max_size=n_max)
+
+
+# a failing run is reported as drawn: shrinking it would replay thousands of slots
+NO_SHRINK = (Phase.explicit, Phase.reuse, Phase.generate)
+FIELD_CASES = [(name, p) for name in FAST_SCALES for p in deployable(name)]
+
+
+def _field(name, policy, evs, seed):
+    note(f"{name} {policy} seed={seed} events={evs}")
+    svc = InprocService()
+    f = Field(svc, "p", name, policy, seed)
+    for _ in range(WARMUP):  # a plant in its normal regime before the field happens
+        f.step()
+    run_events(f, evs)
+    assert step_errors(svc) == {}
+    assert_recovered(f, name, policy)
+
+
+@pytest.mark.parametrize("name,policy", FIELD_CASES)
+@settings(max_examples=2, deadline=None, phases=NO_SHRINK,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(evs=events(outage_max=200, n_max=5), seed=st.integers(0, 2**31 - 1))
+def test_field_traffic(name, policy, evs, seed):
+    _field(name, policy, evs, seed)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,policy", FIELD_CASES)
+@settings(max_examples=10, deadline=None, phases=NO_SHRINK,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(evs=events(outage_max=10_000, n_max=8), seed=st.integers(0, 2**31 - 1))
+def test_field_traffic_long_outages(name, policy, evs, seed):
+    _field(name, policy, evs, seed)
+
+
+# --------------------------------------------------------------------------- issue 13, bullet 1
+
+OUTAGE_CASES = [pytest.param(name, p, marks=() if name in FAST_SCALES else pytest.mark.slow)
+                for name in SHIPPED for p in deployable(name)]
+
+
+@pytest.mark.parametrize("name,policy", OUTAGE_CASES)
+def test_300_slots_without_sensor_packets_then_packets_again(name, policy):
+    """300 slots (3 s at 10 ms) in which no sensor packet arrives while the actuators are
+    acknowledged as usual, then the packets again: no error, and the estimate recovers."""
+    svc = InprocService()
+    f = Field(svc, "p", name, policy, 0)
+    for _ in range(WARMUP):
+        f.step()
+    for _ in range(300):
+        f.step(sensors=False)
+    f.state()
+    assert step_errors(svc) == {}
+    f.step()  # the first packets again
+    f.state()
+    assert_recovered(f, name, policy)
+    assert step_errors(svc) == {}
