@@ -1,13 +1,15 @@
 """Loss rates estimated by the service at PUT: how long, and what it costs the other plants.
 
 (a) The time of one estimation (``wncs.calibration.loss_rates``, sa_aoi, 50 episodes of
-    100 slots) at L5-N5-M5 and L20-N20-M20: all episodes side by side without pauses
-    (what ``python -m sim loss-rates`` runs), and as the service's background
-    :class:`service.runtime.Calibrator` runs it (groups of episodes, a pause between steps).
+    100 slots) at L5-N5-M5 and L20-N20-M20: in this process, all episodes side by side
+    without pauses (what ``python -m sim loss-rates`` runs); as the service's
+    :class:`service.runtime.Calibrator` runs it (in its child process at nice 19, started
+    before the timing); and as the Calibrator runs it where it has no child process (on a
+    thread, groups of episodes with a pause between steps).
 (b) The in-process step of another plant (``PlantController.step``, L20-N20-M20,
-    sa_aoi+sa_lqr) paced at one request per millisecond: idle, beside the Calibrator's
-    estimation on its thread, and beside an estimation on a thread without pauses; the
-    three in the same run, their medians and p99 and the ratios against idle.
+    sa_aoi+sa_lqr) paced at one request per millisecond: idle, and beside L20-N20-M20
+    estimations back to back in each of those three ways; all in the same run, their
+    medians and p99 and the ratios against idle.
 
     python benchmarks/calibration_load.py [--seconds 4] [--out docs/results/calibration-load.md]
 """
@@ -42,16 +44,18 @@ def pct(v, q):
 
 def estimation_times(name: str, repeats: int) -> dict:
     sc = load(ROOT / "scenarios" / f"{name}.json")
-    plain, paced = [], []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        loss_rates(sc, "sa_aoi")
-        plain.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        Calibrator().rates(sc, "sa_aoi")
-        paced.append(time.perf_counter() - t0)
-    return {"scenario": name, "plain_s": float(np.median(plain)),
-            "calibrator_s": float(np.median(paced)), "repeats": repeats}
+    out = {"scenario": name, "repeats": repeats}
+    ways = {"plain_s": lambda: loss_rates(sc, "sa_aoi"),
+            "process_s": lambda: Calibrator().rates(sc, "sa_aoi"),
+            "thread_s": lambda: Calibrator(processes=False).rates(sc, "sa_aoi")}
+    for key, fn in ways.items():
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        out[key] = float(np.median(ts))
+    return out
 
 
 def _plant():
@@ -93,15 +97,17 @@ def disturbance(seconds: float) -> dict:
     rng = np.random.default_rng(0)
     _steps(ctl, 0.5, rng)  # warm-up
     rows = {}
-    for mode in ("idle", "calibrator", "no pauses"):
+    for mode in ("idle", "child process", "thread, paced", "thread, no pauses"):
         stop = threading.Event()
         runs = []
 
         def work(mode=mode, stop=stop, runs=runs):
             while not stop.is_set():
                 t0 = time.perf_counter()
-                if mode == "calibrator":
+                if mode == "child process":
                     Calibrator().rates(sc20, "sa_aoi")
+                elif mode == "thread, paced":
+                    Calibrator(processes=False).rates(sc20, "sa_aoi")
                 else:
                     loss_rates(sc20, "sa_aoi")
                 runs.append(time.perf_counter() - t0)
@@ -130,6 +136,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "docs/results/calibration-load.md")
     args = ap.parse_args(argv)
     load0 = os.getloadavg()[0]
+    Calibrator().rates(load(ROOT / "scenarios" / "L4-N5-M6.json"), "round_robin")  # start it
     times = [estimation_times(n, args.repeats) for n in ("L5-N5-M5", "L20-N20-M20")]
     dist = disturbance(args.seconds)
     load1 = os.getloadavg()[0]
@@ -142,15 +149,17 @@ def main(argv=None) -> int:
         "machine: idle figures are not those of an idle machine).", "",
         "(a) One estimation of sa_aoi's loss rates (50 episodes × 100 slots), median of "
         f"{args.repeats}:", "",
-        "| scenario | all episodes at once, no pauses | as the service's Calibrator runs it |",
-        "|---|---:|---:|",
+        "| scenario | here, all episodes at once | the Calibrator's child process (nice 19) "
+        "| the Calibrator on a thread (paced) |",
+        "|---|---:|---:|---:|",
     ]
     for t in times:
-        lines.append(f"| {t['scenario']} | {t['plain_s']:.2f} s | {t['calibrator_s']:.2f} s |")
+        lines.append(f"| {t['scenario']} | {t['plain_s']:.2f} s | {t['process_s']:.2f} s | "
+                     f"{t['thread_s']:.2f} s |")
     lines += [
         "", "(b) Step of another plant (L20-N20-M20, sa_aoi+sa_lqr, in-process "
-        "`PlantController.step`, one request a millisecond) while an L20-N20-M20 "
-        "estimation runs on a thread, back to back:", "",
+        "`PlantController.step`, one request a millisecond) while L20-N20-M20 "
+        "estimations run back to back:", "",
         "| beside | steps | p50 µs | p99 µs | max µs | p50 / idle | p99 / idle |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]

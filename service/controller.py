@@ -912,14 +912,19 @@ class Plants:
                   need: list):
         """The background job of a plant: the missing loss rates, then its policy (when
         ``own``) and its fallback designed with them."""
-        rates = {**rates, **{s: self.calibrator.rates(sc, s) for s in need}}
-        policy, error = None, None
+        cal = self.calibrator
+        rates = {**rates, **{s: cal.rates(sc, s) for s in need}}
+        policy = fallback = error = None
         if own:
             try:
-                policy = build_policy(name, sc, rates)
+                policy = cal.design(name, sc, rates)
             except PolicyError as e:  # not converged: the stand-in answers on
                 error = e
-        return policy, fallback_policy(sc, fb_name, rates), error
+        try:
+            fallback = cal.design(fb_name, sc, rates)
+        except PolicyError as e:  # its E = 0 design answers on
+            log.warning("fallback %s for scenario %s: %s", fb_name, sc.name, e)
+        return policy, fallback, error
 
     def put(self, plant_id: str, config: PlantConfig, model_path: Path | None = None):
         ctl = self.build(plant_id, config, model_path)

@@ -23,10 +23,13 @@ import hashlib
 import json
 import logging
 import math
+import multiprocessing
+import os
 import queue
 import threading
 import time
-from concurrent.futures import Future
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -142,27 +145,53 @@ def interim_policy(name: str, scenario: Scenario) -> Policy:
                   info={"loss_rates": [0.0] * sc.N})
 
 
+_POOL: ProcessPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+_POOL_FAILED = False
+
+
+def _pool() -> ProcessPoolExecutor | None:
+    """The one child process of this service that estimates loss rates and designs
+    policies, at the lowest CPU priority; None where no child process can be started."""
+    global _POOL, _POOL_FAILED
+    with _POOL_LOCK:
+        if _POOL is None and not _POOL_FAILED:
+            try:
+                # spawn: a fresh interpreter (no copy of this process's threads or sessions);
+                # os.nice(19): the slots of this process go first when the CPUs are busy
+                _POOL = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                            initializer=os.nice, initargs=(19,))
+            except (OSError, ValueError) as e:
+                _POOL_FAILED = True
+                log.warning("no child process for loss rates (%s); estimating them on a "
+                            "thread of this process", e)
+        return _POOL
+
+
 class Calibrator:
-    """Loss rates the service estimates itself, for scenarios with none stored.
+    """Loss rates the service estimates itself, for scenarios with none stored, and the
+    policies designed with them.
 
     :func:`wncs.calibration.loss_rates` on the calibration streams of
     :data:`wncs.calibration.SEED`, as ``python -m sim loss-rates`` stores them (so a
-    shipped scenario gets the stored numbers again). Jobs run one at a time on a
-    daemon thread, in small steps with a pause between them: a step of the
-    estimation holds the interpreter lock for well under a millisecond, so the
-    event loop's slots wait for it at most that long
-    (``benchmarks/calibration_load.py``). Each (scenario, scheduler) is estimated
-    once per process.
+    shipped scenario gets the stored numbers again). Jobs run one at a time, from a
+    daemon thread that waits for a child process at nice 19 (:func:`_pool`): the
+    estimation shares neither the interpreter lock nor, on a busy machine, the CPU with
+    the slots (``benchmarks/calibration_load.py``). Where no child process can be
+    started it runs on that thread in small steps with a pause between them, so that a
+    slot waits for the interpreter lock at most one step. Each (scenario, scheduler) is
+    estimated once per process.
     """
 
-    GROUP = 5  # episodes per step
+    GROUP = 5  # episodes per step on the thread
     PAUSE_S = 5e-5  # between steps: the lock goes to whichever thread waits for it
 
     def __init__(self, seed: int = calibration.SEED, episodes: int = calibration.EPISODES,
-                 on_done=None):
+                 on_done=None, processes: bool = True):
         self.seed = seed
         self.episodes = episodes
         self.on_done = on_done  # callback(result: "ok" | "failed", seconds)
+        self.processes = processes
         self._rates: dict[tuple[str, str], list] = {}
         self._lock = threading.Lock()
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
@@ -181,12 +210,32 @@ class Calibrator:
             E = self._rates.get(key)
         if E is None:
             pause = self.PAUSE_S
-            E = calibration.loss_rates(scenario, scheduler, self.seed, self.episodes,
-                                       group=self.GROUP,
-                                       between=lambda: time.sleep(pause)).tolist()
+            E = self._call(
+                calibration.loss_rates, (scenario, scheduler, self.seed, self.episodes),
+                lambda: calibration.loss_rates(scenario, scheduler, self.seed, self.episodes,
+                                               group=self.GROUP,
+                                               between=lambda: time.sleep(pause))).tolist()
             with self._lock:
                 self._rates[key] = E
         return E
+
+    def design(self, name: str, scenario: Scenario, rates: dict):
+        """:func:`make_policy` of ``name`` with ``rates`` (raises PolicyError): from a job."""
+        return self._call(make_policy, (name, scenario, rates),
+                          lambda: make_policy(name, scenario, rates))
+
+    def _call(self, fn, args, here):
+        pool = _pool() if self.processes else None
+        if pool is not None:
+            try:
+                return pool.submit(fn, *args).result()
+            except BrokenProcessPool as e:
+                global _POOL, _POOL_FAILED
+                with _POOL_LOCK:
+                    _POOL, _POOL_FAILED = None, True
+                log.warning("the loss-rate process failed (%s); estimating on a thread of "
+                            "this process from now on", e)
+        return here()
 
     def submit(self, fn) -> Future:
         """Run ``fn()`` on the worker thread; its result or exception in the future."""

@@ -601,3 +601,12 @@ def test_inproc_wait_ready_makes_a_new_scenario_reproducible(small_scenario):
             got.append(rep)
         replies.append(got)
     assert replies[0] == replies[1]
+
+
+def test_calibrator_in_a_child_process_or_on_a_thread_gives_the_same_rates(small_scenario):
+    sc = small_scenario
+    want = loss_rates(sc, "persistent").tolist()
+    assert Calibrator().rates(sc, "persistent") == want
+    assert Calibrator(processes=False).rates(sc, "persistent") == want
+    pol = Calibrator().design("persistent+lqr", sc, {})
+    assert pol.name == "persistent+lqr" and pol.scheduler.randomised
