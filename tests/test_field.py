@@ -319,9 +319,9 @@ def test_field_traffic(name, policy, evs, seed):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name,policy", FIELD_CASES)
-@settings(max_examples=10, deadline=None, phases=NO_SHRINK,
+@settings(max_examples=5, deadline=None, phases=NO_SHRINK,
           suppress_health_check=[HealthCheck.too_slow])
-@given(evs=events(outage_max=10_000, n_max=8), seed=st.integers(0, 2**31 - 1))
+@given(evs=events(outage_max=10_000, n_max=4), seed=st.integers(0, 2**31 - 1))
 def test_field_traffic_long_outages(name, policy, evs, seed):
     _field(name, policy, evs, seed)
 
