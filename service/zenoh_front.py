@@ -1,11 +1,17 @@
 """The zenoh front (SPEC §5): the same controllers as HTTP, over pub/sub and a queryable.
 
-In: ``wncs/{plant}/csi`` (``slot``, ``csi``: opens slot t, closes slot t−1),
-``wncs/{plant}/sensor/{m}`` (``slot`` it was sent in, ``value``),
+Per-device keys. In: ``wncs/{plant}/csi`` (``slot``, ``csi``: opens slot t, closes slot
+t−1), ``wncs/{plant}/sensor/{m}`` (``slot`` it was sent in, ``value``),
 ``wncs/{plant}/ack/{n}`` (``slot`` of the command). Out: ``wncs/{plant}/schedule``
-(the /step reply) and ``wncs/{plant}/actuator/{n}/cmd`` (``slot``, ``u``). The
-queryable ``wncs/{plant}/step`` takes the /step body and answers the reply (an
-error reply ``{"status", "detail"}`` for 404/409/422).
+(the /step reply) and ``wncs/{plant}/actuator/{n}/cmd`` (``slot``, ``u``).
+Aggregated frames, beside them: in ``wncs/{plant}/uplink`` (the /step body: one
+message a slot), out ``wncs/{plant}/downlink`` (the reply), each in JSON or the binary
+layout of :mod:`service.zenoh_frames`, named by the message's zenoh encoding; a slot
+stepped by an uplink is answered on the downlink only, one stepped by per-device
+messages on the per-device keys only. The queryable ``wncs/{plant}/step`` takes the
+/step body (JSON, or the binary uplink) and answers the reply in the same form (an
+error reply ``{"status", "detail"}`` for 404/409/422, JSON). Every key is in
+``openapi/asyncapi.yaml`` (a test holds the two together).
 
 zenoh callbacks run on zenoh's threads and only enqueue; one slot task on the
 event loop drains the queue, so controllers are only touched from the loop
@@ -32,17 +38,30 @@ import time
 from typing import Annotated
 
 import zenoh
-from pydantic import AllowInfNan, BaseModel, ConfigDict, Strict, StrictInt, ValidationError
+from pydantic import AllowInfNan, BaseModel, ConfigDict, Strict, ValidationError
 
 from .config import ZenohSettings
 from .controller import step_batch
 from .errors import BadInputError, PlantNotFoundError, SlotConflictError
-from .schemas import Measurement, StepRequest
+from .schemas import Gain, Measurement, Slot, StepRequest
+from .zenoh_frames import DOWNLINK_BINARY, UPLINK_BINARY, FrameError, encode_downlink, uplink_parts
 from .zenoh_security import service_config
 
 log = logging.getLogger("service.zenoh")
 
 Finite = Annotated[float, Strict(), AllowInfNan(False)]
+
+# The keys of SPEC §5 that the front takes, publishes and answers (openapi/asyncapi.yaml
+# documents each; tests/test_zenoh_frames.py holds the two together).
+INPUT_KEYS = ("wncs/{plant}/csi", "wncs/{plant}/sensor/{m}", "wncs/{plant}/ack/{n}",
+              "wncs/{plant}/uplink")
+OUTPUT_KEYS = ("wncs/{plant}/schedule", "wncs/{plant}/actuator/{n}/cmd",
+               "wncs/{plant}/downlink")
+QUERYABLE_KEYS = ("wncs/{plant}/step",)
+SUBSCRIBED = "wncs/*/**"  # every input through one subscriber (see start)
+_INPUTS = frozenset(k.split("/")[2] for k in INPUT_KEYS)
+_ENC_JSON = zenoh.Encoding.APPLICATION_JSON
+_ENC_DOWN = zenoh.Encoding(DOWNLINK_BINARY)
 
 
 class _Msg(BaseModel):
@@ -50,17 +69,23 @@ class _Msg(BaseModel):
 
 
 class CsiMsg(_Msg):
-    slot: StrictInt
-    csi: list[list[Finite]]
+    """``wncs/{plant}/csi``: the CSI of slot ``slot``, which it opens (closing the one before)."""
+
+    slot: Slot
+    csi: list[list[Gain]]
 
 
 class SensorMsg(_Msg):
-    slot: StrictInt
+    """``wncs/{plant}/sensor/{m}``: sensor m's packet, sent in slot ``slot``."""
+
+    slot: Slot
     value: Finite
 
 
 class AckMsg(_Msg):
-    slot: StrictInt
+    """``wncs/{plant}/ack/{n}``: actuator n got its command of slot ``slot``."""
+
+    slot: Slot
 
 
 class _Pending:
@@ -124,9 +149,9 @@ class ZenohFront:
         # own thread, so separate csi / sensor / ack subscribers would lose the order
         # the simulator publishes in (all of slot t−1's packets before slot t's CSI).
         self._decl = [
-            s.declare_subscriber("wncs/*/**", self._on_sample,
+            s.declare_subscriber(SUBSCRIBED, self._on_sample,
                                  allowed_origin=zenoh.Locality.REMOTE),
-            s.declare_queryable("wncs/*/step", self._on_query),
+            s.declare_queryable(QUERYABLE_KEYS[0].replace("{plant}", "*"), self._on_query),
         ]
         self._task = asyncio.create_task(self._slot_task(), name="zenoh-slot-task")
         self.running = True
@@ -159,7 +184,10 @@ class ZenohFront:
 
     # ------------------------------------------------------------------ zenoh threads
     def _on_sample(self, sample):
-        self._hand_over(("sample", str(sample.key_expr), sample.payload.to_bytes(), None,
+        key = str(sample.key_expr)
+        # an uplink's form is its encoding (read here: the sample is not kept)
+        self._hand_over(("sample", key, sample.payload.to_bytes(),
+                         str(sample.encoding) if key.endswith("/uplink") else None,
                          time.perf_counter_ns()))
 
     def _on_query(self, query):
@@ -205,16 +233,16 @@ class ZenohFront:
         # plant still sees its messages in the order they came
         closing: list = []
         waiting: set[str] = set()
-        for kind, key, payload, query, t_recv in items:
+        for kind, key, payload, extra, t_recv in items:
             try:
                 plant = key.split("/", 2)[1] if key.count("/") >= 2 else ""
                 if closing and (kind == "query" or plant in waiting):
                     batch, closing, waiting = closing, [], set()
                     self._step_closing(batch)
                 if kind == "query":
-                    self._handle_query(key, payload, query, t_recv)
+                    self._handle_query(key, payload, extra, t_recv)
                     continue
-                job = self._handle_sample(key, payload, t_recv)
+                job = self._handle_sample(key, payload, t_recv, extra)
                 if job is not None:
                     closing.append(job)
                     waiting.add(job[0])
@@ -230,14 +258,18 @@ class ZenohFront:
         label = plant if plant in self.svc.plants else "?"
         self.svc.metrics.zenoh_dropped.labels(label, reason).inc(n)
 
-    def _handle_sample(self, key, payload, t_recv):
+    def _handle_sample(self, key, payload, t_recv, encoding=None):
         parts = key.split("/")
         plant, what = parts[1], parts[2]
-        if what not in ("csi", "sensor", "ack"):
+        if what not in _INPUTS:
             return None  # outputs of this or another controller
         if plant not in self.svc.plants:
             return self._drop(plant, "unknown_plant")
         ctl = self.svc.plants.get(plant)
+        if what == "uplink":
+            if len(parts) != 3:
+                return self._drop(plant, "malformed")
+            return self._uplink(plant, ctl, payload, encoding, t_recv)
         try:
             if what == "csi" and len(parts) == 3:
                 msg = CsiMsg.model_validate_json(payload)
@@ -293,14 +325,33 @@ class ZenohFront:
                 self._drop(plant, "late", lost)
             meas, acks = [], []
         req = StepRequest.model_construct(slot=s, csi=msg.csi, measurements=meas, acks=acks)
-        return plant, ctl, req, t_recv
+        return plant, ctl, req, None, t_recv, None
+
+    def _uplink(self, plant, ctl, payload: bytes, encoding, t_recv: int):
+        """The step an uplink frame asks for, as :meth:`_closing`; the slot semantics of
+        HTTP, the refusals dropped and counted: an older slot is ``late``, the open one
+        again ``duplicate`` (whatever its body: nothing changes), a frame that does not
+        parse ``malformed`` (and so, once stepped, one the plant refuses)."""
+        binary = encoding == UPLINK_BINARY
+        try:
+            req = _request(payload, binary)
+        except (ValidationError, FrameError):
+            return self._drop(plant, "malformed")
+        if ctl.slot is not None and req.slot <= ctl.slot:
+            return self._drop(plant, "duplicate" if req.slot == ctl.slot else "late")
+        pend = self._pending.get(plant)
+        if pend is not None and (pend.meas or pend.acks):
+            # per-device packets of the open slot: the frame closes it without them
+            self._drop(plant, "late", len(pend.meas) + len(pend.acks))
+            self._pending[plant] = _Pending(ctl.slot)
+        return plant, ctl, req, payload, t_recv, "binary" if binary else "json"
 
     def _step_closing(self, closing: list) -> None:
         """Step the slots of :meth:`_closing` together; publish each plant's schedule and
         commands."""
         self.svc.metrics.batch_size.observe(len(closing))
-        results = step_batch([(ctl, req, None, t_recv) for _, ctl, req, t_recv in closing])
-        for (plant, ctl, req, _), res in zip(closing, results, strict=True):
+        results = step_batch([(ctl, req, raw, t_recv) for _, ctl, req, raw, t_recv, _ in closing])
+        for (plant, ctl, req, _, _, form), res in zip(closing, results, strict=True):
             if isinstance(res, (BadInputError, SlotConflictError)):
                 log.warning("plant %s slot %d over zenoh refused: %s", plant, req.slot, res)
                 self._drop(plant, "malformed")
@@ -308,12 +359,19 @@ class ZenohFront:
             if isinstance(res, Exception):
                 log.error("zenoh step of plant %s failed", plant, exc_info=res)
                 continue
-            self._published(plant, ctl, req.slot, *res)
+            self._published(plant, ctl, req.slot, *res, form)
 
-    def _published(self, plant, ctl, s, body, stepped):
+    def _published(self, plant, ctl, s, body, stepped, form=None):
         pend = self._pending[plant] = _Pending(ctl.slot)
         if self.svc.store is not None and stepped:
             self.svc.store.stepped(ctl)
+        if form is not None:  # an uplink's slot: the reply on the downlink, in its form
+            if form == "binary":
+                self._publish(f"wncs/{plant}/downlink", encode_downlink(json.loads(body)),
+                              _ENC_DOWN)
+            else:
+                self._publish(f"wncs/{plant}/downlink", body)
+            return
         self._publish(f"wncs/{plant}/schedule", body)
         sc = ctl.sc
         sent = pend.sent(ctl.D_prev)  # also what the slot's packets are checked against
@@ -332,11 +390,14 @@ class ZenohFront:
             except Exception:  # the session may be closing
                 pass
 
-    def _publish(self, key, payload: bytes):
+    def _publish(self, key, payload: bytes, encoding=None):
         pub = self._pub.get(key)
         if pub is None:
-            pub = self._pub[key] = self.session.declare_publisher(key)
-        pub.put(payload)
+            pub = self._pub[key] = self.session.declare_publisher(key, encoding=_ENC_JSON)
+        if encoding is None:
+            pub.put(payload)
+        else:
+            pub.put(payload, encoding=encoding)
 
     def _handle_query(self, key, payload, query, t_recv):
         parts = key.split("/")
@@ -344,8 +405,13 @@ class ZenohFront:
             if len(parts) != 3:
                 raise PlantNotFoundError(key)
             ctl = self.svc.plants.get(parts[1])
+            enc = query.encoding
+            binary = enc is not None and str(enc) == UPLINK_BINARY
             try:
-                req = StepRequest.model_validate_json(payload)
+                req = _request(payload, binary)
+            except FrameError as e:
+                return self._reply_err(query, 422, [{"loc": ["body"], "msg": str(e),
+                                                     "type": "frame"}])
             except ValidationError as e:
                 errs = e.errors(include_url=False, include_context=False, include_input=False)
                 detail = [{"loc": ["body", *err["loc"]], "msg": err["msg"], "type": err["type"]}
@@ -356,7 +422,11 @@ class ZenohFront:
                 self._pending[parts[1]] = _Pending(ctl.slot)
                 if self.svc.store is not None:
                     self.svc.store.stepped(ctl)
-            query.reply(query.key_expr, body)
+            if binary:
+                query.reply(query.key_expr, encode_downlink(json.loads(body)),
+                            encoding=_ENC_DOWN)
+            else:
+                query.reply(query.key_expr, body, encoding=_ENC_JSON)
         except BadInputError as e:
             self._reply_err(query, 422, e.detail())
         except SlotConflictError as e:
@@ -368,7 +438,20 @@ class ZenohFront:
 
     @staticmethod
     def _reply_err(query, status, detail):
-        query.reply_err(json.dumps({"status": status, "detail": detail}).encode())
+        query.reply_err(json.dumps({"status": status, "detail": detail}).encode(),
+                        encoding=_ENC_JSON)
+
+
+def _request(payload: bytes, binary: bool) -> StepRequest:
+    """The /step body of an uplink or a query: JSON parsed by pydantic as HTTP parses it,
+    or the binary layout (:func:`service.zenoh_frames.uplink_parts`) validated by the same
+    model (faster than ``model_construct``, and the same checks as JSON)."""
+    if not binary:
+        return StepRequest.model_validate_json(payload)
+    s, csi, sensors, values, acks = uplink_parts(payload)
+    return StepRequest.model_validate(
+        {"slot": s, "csi": csi, "acks": acks,
+         "measurements": [{"sensor": m, "value": v} for m, v in zip(sensors, values, strict=True)]})
 
 
 def _cmd(slot: int, u) -> bytes:

@@ -133,7 +133,8 @@ def _transport(args, sc):
     if args.transport == "zenoh":
         return ZenohTransport(args.connect, create_url=args.url,
                               lockstep_timeout_s=None if args.pacing else args.timeout_ms / 1e3,
-                              token=args.token, auth=ZenohAuth.from_args(args))
+                              token=args.token, auth=ZenohAuth.from_args(args),
+                              frames=args.frames, encoding=args.encoding)
     return InprocTransport()
 
 
@@ -202,6 +203,8 @@ def _run(args, sc, faults, svc) -> int:
     runs = h.run(args.slots)
     tr.close()
     rep = summary(runs, args.slots, h.dropped, h.dropped_note)
+    if args.transport == "zenoh":
+        rep.update({"frames": args.frames, "encoding": args.encoding})
     rep.update({"transport": args.transport, "policy": args.policy, "scenario": sc.name,
                 "seed": args.seed, "slot_ms": args.slot_ms, "faults": faults.counts,
                 "events": h.events})
@@ -213,7 +216,11 @@ def _run(args, sc, faults, svc) -> int:
         print(json.dumps(rep))
     else:
         lat = rep["latency_ms"]
-        print(f"{args.transport}: {rep['plants']} plant(s) × {args.slots} slots, policy "
+        how = args.transport
+        if args.transport == "zenoh":
+            how += (f" ({args.frames}, {args.encoding})" if args.frames == "aggregated"
+                    else f" ({args.frames})")
+        print(f"{how}: {rep['plants']} plant(s) × {args.slots} slots, policy "
               f"{args.policy}, seed {args.seed}")
         print(f"  J_true {_fmt(rep['J_true'])}   J_est {_fmt(rep['J_est'])}")
         if lat["p50"] is not None:
@@ -249,9 +256,12 @@ def cmd_load(args) -> int:
                args.budget_s, log=(lambda *_: None) if args.json else print,
                connect=args.connect if args.transport == "zenoh" else None,
                rerun_stalled=args.rerun_stalled, min_steps=args.min_steps,
-               zenoh_auth=ZenohAuth.from_args(args))
+               zenoh_auth=ZenohAuth.from_args(args), frames=args.frames,
+               encoding=args.encoding)
     res.update({"transport": args.transport, "slot_ms": args.slot_ms, "policy": args.policy,
                 "scenario": args.scenario})
+    if args.transport == "zenoh":
+        res.update({"frames": args.frames, "encoding": args.encoding})
     if args.out:
         from .load import write_report
 
@@ -271,6 +281,9 @@ def argv_of_load(args) -> list[str]:
     out = ["load", f"--transport {args.transport}", f"--url {args.url}"]
     if args.transport == "zenoh":
         out.append(f"--connect {args.connect}")
+        out.append(f"--frames {args.frames}")
+        if args.frames == "aggregated":
+            out.append(f"--encoding {args.encoding}")
         out += [f"--zenoh-{f} {getattr(args, 'zenoh_' + f)}"
                 for f in ("credentials", "ca", "cert", "key", "config")
                 if getattr(args, "zenoh_" + f, None)]
@@ -292,14 +305,15 @@ def cmd_demo(args) -> int:
 
     try:
         return demo(args.scenario, args.slots, args.slot_ms, args.seed,
-                    auth=ZenohAuth.from_args(args))
+                    auth=ZenohAuth.from_args(args), frames=args.frames,
+                    encoding=args.encoding)
     except ValueError as e:  # zenoh options that cannot work
         print(f"error: {e}", file=sys.stderr)
         return 2
 
 
 def main(argv=None) -> int:
-    from .transports import add_zenoh_options
+    from .transports import add_frames_options, add_zenoh_options
 
     ap = argparse.ArgumentParser(prog="python -m sim", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -353,6 +367,7 @@ def main(argv=None) -> int:
                     help="with --spawn: the service persists state every S slots")
     rn.add_argument("--restart-at", type=int, default=None, metavar="SLOT",
                     help="with --spawn: kill -9 the service before this slot and restart it")
+    add_frames_options(rn)
     add_zenoh_options(rn)
     rn.set_defaults(fn=cmd_run)
     ld = sub.add_parser("load", help="ramp plants until deadline misses pass 0.1 %%")
@@ -380,6 +395,7 @@ def main(argv=None) -> int:
                     "hypervisor took CPU time (steal) (default: on)")
     ld.add_argument("--json", action="store_true")
     ld.add_argument("--out", default=None, help="write the stages as .md and .json here")
+    add_frames_options(ld)
     add_zenoh_options(ld)
     ld.set_defaults(fn=cmd_load)
     dm = sub.add_parser("demo", help="the service driven live over HTTP and zenoh")
@@ -387,6 +403,7 @@ def main(argv=None) -> int:
     dm.add_argument("--slots", type=int, default=1000)
     dm.add_argument("--slot-ms", type=float, default=10.0)
     dm.add_argument("--seed", type=int, default=0)
+    add_frames_options(dm)
     add_zenoh_options(dm, service=True)
     dm.set_defaults(fn=cmd_demo)
     from .own_plant import add_parser as add_scenario_parser
@@ -398,6 +415,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if getattr(args, "episodes", 1) < 1:
         ap.error("--episodes must be >= 1")
+    if getattr(args, "frames", "per-device") == "per-device" \
+            and getattr(args, "encoding", "json") != "json":
+        ap.error("--encoding binary is for --frames aggregated (per-device messages are JSON)")
     try:
         return args.fn(args)
     except (ScenarioError, PolicyError) as e:

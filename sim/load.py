@@ -6,11 +6,12 @@ and one batched radio (each plant still draws from its own episode's
 streams, so its trajectory is the one ``sim run`` gives that episode), and the
 groups' phases are spread evenly over the period, as independent plants'
 clocks are. Over HTTP each plant has a raw keep-alive HTTP/1.1 connection; over
-zenoh every device publishes or subscribes on its own key (a plant is created
-over HTTP first). The generator is kept lean so that it is not what saturates:
-a worker wakes once per group and slot, request bodies are written as text,
-replies are read with plain Python, and HTTP replies are timed by the kernel's
-receive timestamp (the latency is the service's and the network's, not the
+zenoh every device publishes or subscribes on its own key, or (``frames="aggregated"``)
+each plant's gateway publishes one uplink frame a slot and takes the downlink frame, in
+JSON or binary (a plant is created over HTTP first). The generator is kept lean so that
+it is not what saturates: a worker wakes once per group and slot, request bodies are
+written as text, replies are read with plain Python, and HTTP replies are timed by the
+kernel's receive timestamp (the latency is the service's and the network's, not the
 generator's). A step counts as a deadline miss when its reply comes later than
 the slot budget or says ``deadline_met: false``. The capacity is the largest
 plant count whose misses stay at or below 0.1 % and whose p99 latency stays
@@ -107,6 +108,14 @@ class _Slotted:
             out.append(f'{{"slot": {s}, "csi": {csi}, "measurements": [{m}], "acks": '
                        f'[{", ".join(map(str, acks))}]}}'.encode())
         return out
+
+    def frames(self, s: int) -> list[bytes]:
+        """The binary uplink frames of slot s (:mod:`service.zenoh_frames`): the same
+        bodies as :meth:`bodies`, floats as float64."""
+        from service.zenoh_frames import encode_uplink
+
+        return [encode_uplink(s, G, meas, acks)
+                for G, meas, acks in zip(self.radio.csi, self.meas, self.acks, strict=True)]
 
     def take(self, i: int, chans, u) -> None:
         self.chans[i] = chans
@@ -365,8 +374,9 @@ def _phase_groups(plant_ids, phases, sc, seed):
 
 
 def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0, phases,
-                  token=None, auth=None):
-    """Plants of one worker over zenoh: every device on its own key, paced at the slot.
+                  token=None, auth=None, frames="per-device", encoding="json"):
+    """Plants of one worker over zenoh: every device on its own key, or one uplink and
+    one downlink frame a plant and slot, paced at the slot.
 
     The main thread only wakes to open slots: the transport's callbacks gather the
     schedules and commands, and a group's slot s is played from what had come when
@@ -375,7 +385,8 @@ def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0,
     from .harness import ReplyError, reply_channels
     from .transports import ZenohTransport
 
-    tr = ZenohTransport(connect, create_url=url, token=token, auth=auth)
+    tr = ZenohTransport(connect, create_url=url, token=token, auth=auth, frames=frames,
+                        encoding=encoding)
     for _, pid in plant_ids:
         tr.create(pid, {"scenario": sc.name, "policy": policy, "seed": seed,
                         "slot_ms": slot_ms}, sc.M, sc.N, settle_s=0.0)
@@ -409,6 +420,12 @@ def _zenoh_worker(connect, url, plant_ids, sc, policy, seed, slots, slot_ms, t0,
         g.s += 1
         if g.s >= slots:
             continue
+        if tr.aggregated:
+            payloads = g.frames(g.s) if encoding == "binary" else g.bodies(g.s)
+            for i, (pid, payload) in enumerate(zip(g.ids, payloads, strict=True)):
+                g.sent[i] = time.perf_counter()
+                tr.send_frame(pid, payload)
+            continue
         for i, (pid, csi, meas, acks) in enumerate(zip(g.ids, g.csi_texts(), g.meas, g.acks,
                                                         strict=True)):
             g.sent[i] = time.perf_counter()
@@ -435,7 +452,7 @@ def _prepare(scenario_path, connect) -> None:
 
 def _worker(args):
     (host, port, plant_ids, scenario_path, policy, seed, slots, slot_ms, t0, token,
-     connect, phases, zenoh_auth) = args
+     connect, phases, zenoh_auth, frames, encoding) = args
     from wncs.scenario import load
 
     sc = _SCENARIOS.get(scenario_path) or load(scenario_path)
@@ -445,7 +462,7 @@ def _worker(args):
         try:
             lat, misses, errors = _zenoh_worker(connect, f"http://{host}:{port}", plant_ids,
                                                 sc, policy, seed, slots, slot_ms, t0, phases,
-                                                token, zenoh_auth)
+                                                token, zenoh_auth, frames, encoding)
         except (OSError, RuntimeError, ValueError) as e:  # no session, or no plants: all missed
             print(f"load worker: {e}", file=sys.stderr)
             lat, misses, errors = [], 0, slots * len(plant_ids)
@@ -512,8 +529,10 @@ def _steal_ms() -> float | None:
 
 
 def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, workers,
-          service_pid=None, token=None, offset=0, connect=None, zenoh_auth=None):
-    """Run one load stage of ``n_plants`` plants for ``slots`` slots; returns its figures."""
+          service_pid=None, token=None, offset=0, connect=None, zenoh_auth=None,
+          frames="per-device", encoding="json"):
+    """Run one load stage of ``n_plants`` plants for ``slots`` slots; returns its figures
+    (over zenoh, ``frames`` and ``encoding`` as :class:`sim.transports.ZenohTransport`)."""
     workers = max(1, min(workers, n_plants))
     groups = [[] for _ in range(workers)]
     for i in range(n_plants):
@@ -539,7 +558,8 @@ def stage(host, port, n_plants, scenario_path, policy, seed, slots, slot_ms, wor
     try:
         with ctx.Pool(workers) as pool:
             res = pool.map(_worker, [(host, port, g, scenario_path, policy, seed, slots,
-                                      slot_ms, t0, token, connect, ph, zenoh_auth)
+                                      slot_ms, t0, token, connect, ph, zenoh_auth, frames,
+                                      encoding)
                                      for g, ph in zip(groups, phases, strict=True)])
     finally:
         stop.set()
@@ -578,7 +598,8 @@ def _ms(v) -> str:
 def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_ms: float,
          start: int, step: int, max_plants: int, workers: int, service_pid=None, token=None,
          budget_s: float = 300.0, log=print, connect: str | None = None,
-         rerun_stalled: bool = True, min_steps: int = 0, zenoh_auth=None):
+         rerun_stalled: bool = True, min_steps: int = 0, zenoh_auth=None,
+         frames: str = "per-device", encoding: str = "json"):
     """Stages of growing size until a stage fails; the capacity is the last one that held.
 
     A stage of ``n`` plants runs ``max(slots, ⌈min_steps / n⌉)`` slots. The result says
@@ -606,7 +627,7 @@ def ramp(url: str, scenario_path: str, policy: str, seed: int, slots: int, slot_
             break
         n_slots = max(slots, -(-min_steps // n))
         st = stage(host, port, n, scenario_path, policy, seed, n_slots, slot_ms, workers,
-                   service_pid, token, offset, connect, zenoh_auth)
+                   service_pid, token, offset, connect, zenoh_auth, frames, encoding)
         offset += n
         ok = st["miss_rate"] <= MISS_LIMIT and (st["p99_ms"] or 1e9) <= slot_ms
         st["held"] = ok

@@ -17,6 +17,15 @@ import time
 from dataclasses import dataclass
 from urllib.parse import urlparse
 
+from service.zenoh_frames import (
+    DOWNLINK_BINARY,
+    JSON,
+    UPLINK_BINARY,
+    FrameError,
+    decode_downlink,
+    encode_uplink,
+)
+
 
 class TransportError(RuntimeError):
     """The service did not answer, or answered with an error status."""
@@ -255,24 +264,58 @@ def zenoh_config(connect: str | None, mode: str = "client", auth: ZenohAuth | No
     return client_config([connect] if connect else [], mode, **fields)
 
 
-class ZenohTransport:
-    """Per-device zenoh messages on the SPEC §5 keys.
+FRAMES = ("per-device", "aggregated")
+ENCODINGS = ("json", "binary")
 
-    The access point publishes ``wncs/{plant}/csi``; every sensor publishes its
-    packet on ``wncs/{plant}/sensor/{m}`` and every actuator its ACK on
-    ``wncs/{plant}/ack/{n}`` (all of slot t−1's packets before slot t's CSI);
-    the simulator listens on ``wncs/{plant}/schedule`` and every actuator on
-    ``wncs/{plant}/actuator/{n}/cmd``. A schedule, or an actuator's command,
-    that has not arrived by the deadline counts as missed: that actuator applies
-    nothing. Plants are created over HTTP (``create_url``) or the queryable-less
-    default of the service.
+
+def check_frames(frames: str, encoding: str) -> None:
+    """Refuse a combination of ``--frames`` and ``--encoding`` that has no meaning."""
+    if frames not in FRAMES:
+        raise ValueError(f"--frames must be one of {', '.join(FRAMES)}, not {frames!r}")
+    if encoding not in ENCODINGS:
+        raise ValueError(f"--encoding must be one of {', '.join(ENCODINGS)}, not {encoding!r}")
+    if frames == "per-device" and encoding != "json":
+        raise ValueError("--encoding binary is for --frames aggregated (per-device messages "
+                         "are JSON)")
+
+
+def add_frames_options(parser) -> None:
+    """``--frames`` and ``--encoding``: how a zenoh client carries a slot (SPEC §5)."""
+    parser.add_argument("--frames", choices=FRAMES, default="per-device",
+                        help="zenoh: every device on its own key, or one uplink and one "
+                        "downlink frame a slot (what a radio gateway forwards)")
+    parser.add_argument("--encoding", choices=ENCODINGS, default="json",
+                        help="zenoh aggregated frames: JSON or the binary layout of "
+                        "service.zenoh_frames")
+
+
+class ZenohTransport:
+    """A plant's slots over zenoh on the SPEC §5 keys, per device or in aggregated frames.
+
+    Per device (``frames="per-device"``): the access point publishes
+    ``wncs/{plant}/csi``; every sensor publishes its packet on
+    ``wncs/{plant}/sensor/{m}`` and every actuator its ACK on ``wncs/{plant}/ack/{n}``
+    (all of slot t−1's packets before slot t's CSI); the simulator listens on
+    ``wncs/{plant}/schedule`` and every actuator on ``wncs/{plant}/actuator/{n}/cmd``.
+    A schedule, or an actuator's command, that has not arrived by the deadline counts
+    as missed: that actuator applies nothing.
+
+    Aggregated (``frames="aggregated"``): a gateway publishes the slot's ``/step`` body
+    on ``wncs/{plant}/uplink`` and hands the reply of ``wncs/{plant}/downlink`` to the
+    devices, in JSON or the binary layout (``encoding``) of
+    :mod:`service.zenoh_frames`; a downlink that has not arrived by the deadline is a
+    missed slot. Plants are created over HTTP (``create_url``).
     """
 
     def __init__(self, connect: str = "tcp/127.0.0.1:7447", create_url: str | None = None,
                  lockstep_timeout_s: float | None = None, token: str | None = None,
-                 auth: ZenohAuth | None = None):
+                 auth: ZenohAuth | None = None, frames: str = "per-device",
+                 encoding: str = "json"):
         import zenoh
 
+        check_frames(frames, encoding)
+        self.frames, self.encoding = frames, encoding
+        self.aggregated = frames == "aggregated"
         self.zenoh = zenoh
         conf = zenoh_config(connect, auth=auth)
         try:
@@ -307,7 +350,7 @@ class ZenohTransport:
         z = self.session
         # the callbacks only note what came and when; it is read on the caller's thread
         st = {"cond": threading.Condition(), "inbox": collections.deque(), "waiting": False,
-              "schedule": {}, "cmd": {}, "pub": {}}
+              "schedule": {}, "cmd": {}, "pub": {}, "frames": self.aggregated, "last": None}
         key = f"wncs/{plant_id}"
         cond, inbox, now = st["cond"], st["inbox"], time.perf_counter
 
@@ -319,6 +362,19 @@ class ZenohTransport:
                         cond.notify_all()
             return cb
 
+        if self.aggregated:
+            def on_frame(sample):  # the downlink, its form named by its encoding
+                inbox.append((now(), str(sample.encoding), sample.payload.to_bytes()))
+                if st["waiting"]:
+                    with cond:
+                        cond.notify_all()
+
+            st["subs"] = [z.declare_subscriber(f"{key}/downlink", _direct(on_frame))]
+            enc = UPLINK_BINARY if self.encoding == "binary" else JSON
+            st["pub"]["uplink"] = z.declare_publisher(f"{key}/uplink",
+                                                      encoding=self.zenoh.Encoding(enc))
+            self._plants[plant_id] = st
+            return
         st["subs"] = [z.declare_subscriber(f"{key}/schedule", _direct(on_sample(None)))]
         st["subs"] += [z.declare_subscriber(f"{key}/actuator/{n}/cmd", _direct(on_sample(n)))
                        for n in range(N)]
@@ -331,9 +387,26 @@ class ZenohTransport:
         self.send(plant_id, body, duplicate, late)
         return self.receive(plant_id, body["slot"], self.lockstep_timeout_s or deadline_s)
 
+    def frame(self, body: dict) -> bytes:
+        """The uplink frame of a ``/step`` body in this transport's encoding."""
+        if self.encoding == "binary":
+            return encode_uplink(body["slot"], body["csi"], body["measurements"], body["acks"])
+        return json.dumps(body).encode()
+
     def send(self, plant_id: str, body: dict, duplicate=False, late=False):
-        """Publish slot s−1's packets and slot s's CSI (every device on its own key)."""
+        """Publish slot s−1's packets and slot s's CSI (every device on its own key), or
+        the slot's uplink frame. Aggregated, ``late`` sends the last slot's frame again
+        after this one (a frame for a closed slot)."""
         st = self._plants[plant_id]
+        if st["frames"]:
+            payload = self.frame(body)
+            pub = st["pub"]["uplink"]
+            for _ in range(2 if duplicate else 1):
+                pub.put(payload)
+            if late and st["last"] is not None:
+                pub.put(st["last"])
+            st["last"] = payload
+            return
         s = body["slot"]
         times = 2 if duplicate else 1
         csi = json.dumps({"slot": s, "csi": body["csi"]})
@@ -362,10 +435,25 @@ class ZenohTransport:
                 ack[n].put(msg)
         pub["csi"].put(f'{{"slot": {s}, "csi": {csi}}}')
 
+    def send_frame(self, plant_id: str, payload: bytes) -> None:
+        """:meth:`send` for a load generator: the uplink frame already encoded."""
+        self._plants[plant_id]["pub"]["uplink"].put(payload)
+
     @staticmethod
     def _sort(st) -> None:
-        """File what the callbacks noted by slot: schedules, and commands by actuator."""
+        """File what the callbacks noted by slot: schedules (or downlink frames), and
+        commands by actuator."""
         inbox, schedules, cmds = st["inbox"], st["schedule"], st["cmd"]
+        if st["frames"]:
+            while inbox:
+                t, enc, payload = inbox.popleft()
+                try:
+                    msg = (decode_downlink(payload) if enc == DOWNLINK_BINARY
+                           else json.loads(payload))
+                    schedules[msg["slot"]] = (msg, t)
+                except (ValueError, FrameError, KeyError, TypeError):
+                    continue  # not a frame of ours: ignored
+            return
         while inbox:
             t, n, payload = inbox.popleft()
             try:
@@ -386,6 +474,10 @@ class ZenohTransport:
         if got is None:
             return None
         sched, t_done = got
+        if st["frames"]:  # the gateway hands each actuator its command of the frame
+            for old in [k for k in st["schedule"] if not isinstance(k, int) or k <= s]:
+                del st["schedule"][old]
+            return sched, t_done
         cmds = st["cmd"].get(s, {})
         try:
             need = [c["actuator"] for c in sched.get("commands", ())]

@@ -87,8 +87,10 @@ def zenoh_service():
         yield svc, f"tcp/127.0.0.1:{zport}"
 
 
-def _zenoh_run(sc, svc, endpoint, slots=SLOTS, faults=None):
-    tr = ZenohTransport(endpoint, create_url=svc.url, lockstep_timeout_s=2.0)
+def _zenoh_run(sc, svc, endpoint, slots=SLOTS, faults=None, frames="per-device",
+               encoding="json"):
+    tr = ZenohTransport(endpoint, create_url=svc.url, lockstep_timeout_s=2.0, frames=frames,
+                        encoding=encoding)
     h = Harness(sc, tr, n_plants=1, seed=0, pacing=False, faults=faults)
     tr.create("plant0", {"scenario": sc.name, "policy": POLICY, "seed": 0}, sc.M, sc.N)
     runs = h.run(slots)
@@ -96,17 +98,27 @@ def _zenoh_run(sc, svc, endpoint, slots=SLOTS, faults=None):
     return runs, summary(runs, slots, h.dropped, h.dropped_note)
 
 
-def test_zenoh_equals_inproc(sc, zenoh_service, inproc_runs):
-    runs, rep = _zenoh_run(sc, *zenoh_service)
+FORMS = [("per-device", "json"), ("aggregated", "json"), ("aggregated", "binary")]
+
+
+@pytest.mark.parametrize("frames, encoding", FORMS)
+def test_zenoh_equals_inproc(sc, zenoh_service, inproc_runs, frames, encoding):
+    """Per-device messages and uplink/downlink frames in JSON and binary: in lock-step, the
+    same seed gives the trajectory of inproc (and so of HTTP), every float equal."""
+    runs, rep = _zenoh_run(sc, *zenoh_service, frames=frames, encoding=encoding)
     assert runs[0].missed == 0, runs[0].errors[:3]
     assert rep["dropped"] == 0, rep["dropped_by_reason"]
     assert runs[0].true_cost == inproc_runs[0].true_cost
     assert runs[0].est_cost == inproc_runs[0].est_cost
 
 
-def test_zenoh_duplicates_and_late_messages_never_hang(sc, zenoh_service):
+@pytest.mark.parametrize("frames, encoding", [FORMS[0], FORMS[2]])
+def test_zenoh_duplicates_and_late_messages_never_hang(sc, zenoh_service, frames, encoding):
+    """Duplicated and late messages (aggregated: a frame sent twice, the last slot's frame
+    again after this one's) are dropped and counted; every slot is answered."""
     faults = Faults(duplicate=0.3, reorder=0.3, seed=1)
-    runs, rep = _zenoh_run(sc, *zenoh_service, slots=60, faults=faults)
+    runs, rep = _zenoh_run(sc, *zenoh_service, slots=60, faults=faults, frames=frames,
+                           encoding=encoding)
     assert faults.counts["duplicated"] > 0 and faults.counts["reordered"] > 0
     assert len(runs[0].true_cost) == 60 and runs[0].missed == 0
     svc, _ = zenoh_service
@@ -125,6 +137,16 @@ def test_zenoh_duplicates_and_late_messages_never_hang(sc, zenoh_service):
     by = rep["dropped_by_reason"]
     assert by["duplicate"] > 0 and by["late"] > 0 and rep["missed_slots"] == 0
     assert rep["dropped"] == sum(by.values()) and all(by[k] <= dropped[k] for k in by)
+    if frames == "aggregated":  # one frame a slot: each fault is one dropped frame
+        assert by == {"duplicate": faults.counts["duplicated"],
+                      "late": faults.counts["reordered"]}
+
+
+def test_run_refuses_binary_per_device_messages():
+    p = _cli("run", "--transport", "zenoh", "--frames", "per-device", "--encoding", "binary",
+             "--slots", "1")
+    assert p.returncode == 2 and "--frames aggregated" in p.stderr
+    assert "Traceback" not in p.stderr
 
 
 METRICS = """\
@@ -365,16 +387,17 @@ def test_load_stage_over_http_and_zenoh(zenoh_service):
     """A short paced stage through each transport: every step answered, the CPU reported.
     (A CLI run: the workers are forked, and this process has zenoh sessions open.)"""
     svc, endpoint = zenoh_service
-    for transport in ("http", "zenoh"):
+    for transport, frames in (("http", []), ("zenoh", []),
+                              ("zenoh", ["--frames", "aggregated", "--encoding", "binary"])):
         p = _cli("load", "--transport", transport, "--url", svc.url, "--connect", endpoint,
                  "--policy", POLICY, "--slots", "40", "--min-steps", "0", "--start", "5",
                  "--max-plants", "5", "--workers", "2", "--service-pid", str(svc.proc.pid),
-                 "--json", timeout=120)
+                 "--json", *frames, timeout=120)
         assert p.returncode == 0, p.stderr
         st = json.loads(p.stdout)["stages"][0]
-        assert st["steps"] == 200 and st["errors"] == 0, st
+        assert st["steps"] == 200 and st["errors"] == 0, (transport, frames, st)
         # a loaded test machine may miss a slot now and then; the stage still finishes
-        assert st["miss_rate"] < 0.1 and st["p50_ms"] < 10.0, st
+        assert st["miss_rate"] < 0.1 and st["p50_ms"] < 10.0, (transport, frames, st)
         assert st["client_cpu_s"] > 0 and st["service_cpu_s"] > 0, st
         # the stall probe reported, and the hypervisor's steal was read
         assert st["stalls"] is not None and st["steal_ms"] is not None, st
