@@ -188,9 +188,9 @@ def in_process(name: str, n: int, model_dir: Path, synthetic: bool = True) -> di
         received = np.zeros((1, sc.M), dtype=bool)
         received[0, [m["sensor"] for m in meas]] = True
         y = np.zeros((1, sc.M))
-        x, P, u = ctl.x_hat.copy(), ctl.P.copy(), ctl.u_prev.copy()
+        x, P, u, R = ctl.x_hat.copy(), ctl.P.copy(), ctl.u_prev.copy(), ctl.R.copy()
         t3 = time.perf_counter_ns()
-        filt.step(x[0], P[0], y[0], received[0], u[0])
+        filt.cov(filt.step(x[0], R, y[0], received[0], u[0])[1])  # the step forms P too
         t4 = time.perf_counter_ns()
         obs = Observation(t=np.array([0]), x_hat=x, P=P, u_prev=u,
                           csi=np.asarray(req.csi)[None], aoi=ctl.aoi)

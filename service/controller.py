@@ -65,6 +65,8 @@ log = logging.getLogger("service.controller")
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}$")
 SHIPPED_LOSS_RATES = Path(__file__).resolve().parents[1] / "models" / "loss_rates.json"
 SNAPSHOT_VERSION = 1
+GAP_HELD = 1000  # lost slots propagated after the estimator's bound took hold
+AOI_MAX = 2**62  # AoI stops counting here (int64)
 RUN_ENDS_AFTER = 100  # slots without a stage failing that end its run of failures (logging)
 
 
@@ -137,6 +139,7 @@ class Opened:
     est_cost: float
     errors: list | None = None  # the stages that raised in this step
     diverged: bool = False  # the estimator saturated in this step
+    R: np.ndarray | None = None  # factor of the slot's prior, P = R Rᵀ
 
 
 class PlantController:
@@ -179,10 +182,10 @@ class PlantController:
         self.metrics = metrics
         self._m = metrics.plant(plant_id)
         self._x0, self._P0 = self._prior(config)
-        # the covariance form (x̂, P) until the slot path moves to the square-root
-        # LoopFilter, which carries a factor of P instead
-        loop_filter = getattr(estimator, "CovarianceLoopFilter", estimator.LoopFilter)
-        self.filter = loop_filter(scenario.A, scenario.B, scenario.C, scenario.V, scenario.W)
+        # the square-root mKF: the plant carries R (P = R Rᵀ), P is derived from it
+        self.filter = estimator.LoopFilter(scenario.A, scenario.B, scenario.C, scenario.V,
+                                           scenario.W)
+        self._R0 = self.filter.factor(self._P0)
         self._failing: dict[str, list] = {}  # stage → [failed slots, clean slots since]
         self._zero_u = np.zeros(scenario.N)
         self._safe_D = np.zeros((scenario.D, scenario.L), dtype=bool)
@@ -216,6 +219,8 @@ class PlantController:
         self.t = 0
         self.x_hat = self._x0[None].copy()
         self.P = self._P0[None].copy()
+        self.R = self._R0.copy()
+        self.diverged = False
         self.u_prev = np.zeros((1, sc.N))
         self.aoi = np.zeros((1, sc.D), dtype=np.int64)
         self.D_prev: np.ndarray | None = None
@@ -387,6 +392,7 @@ class PlantController:
         # nothing is committed until finish: a step that is not finished leaves the
         # plant as it was (abandon undoes the scheduler memory and policy stream)
         x_hat, P, u_rx, aoi, t_new = self.x_hat, self.P, self.u_prev, self.aoi, self.t
+        R, diverged = self.R, self.diverged
         saved = None
         if self.slot is not None:
             lost = s - self.slot  # ≥ 1 slots from the last decision to this one
@@ -396,14 +402,14 @@ class PlantController:
                 y = np.zeros(sc.M)
             u1 = np.where(acked, self.u_prev_tx, 0.0)
             try:
-                xe, Pe = self.filter.step(self.x_hat[0], self.P[0], y, received, u1)
+                xe, R, diverged = self.filter.step(self.x_hat[0], self.R, y, received, u1)
             except Exception as e:  # the best estimate left: predict only, else the prior
                 errors = self._failed(errors, "estimator", e)
                 try:
-                    xe, Pe = self.filter.predict(self.x_hat[0], self.P[0], u1)
+                    xe, R, diverged = self.filter.predict(self.x_hat[0], self.R, u1)
                 except Exception:
-                    xe, Pe = self.x_hat[0], self.P[0]
-            x_hat, P, u_rx = xe[None], Pe[None], u1[None]
+                    xe, R = self.x_hat[0], self.R
+            x_hat, u_rx = xe[None], u1[None]
             delivered = np.concatenate([received, acked])[None]
             decider = self.decider
             if decider is not None:
@@ -417,15 +423,24 @@ class PlantController:
             if lost > 1:
                 missed = lost - 1
                 zero = self._zero_u
-                xe, Pe = x_hat[0], P[0]
+                xe = x_hat[0]
                 try:
+                    held = 0
                     for _ in range(missed):
-                        xe, Pe = self.filter.predict(xe, Pe, zero)
+                        xe, R, d = self.filter.predict(xe, R, zero)
+                        diverged |= d
+                        # a saturated estimate carries no information: once the bound
+                        # has held for GAP_HELD slots, the rest of the gap is counted
+                        # but not propagated (a gap of 2⁶² slots would never return)
+                        held = held + 1 if d else 0
+                        if held >= GAP_HELD:
+                            break
                 except Exception as e:  # the last prior the loop reached
                     errors = self._failed(errors, "estimator", e)
-                x_hat, P = xe[None], Pe[None]
-                aoi = aoi + missed
+                x_hat = xe[None]
+                aoi = np.minimum(aoi + missed, AOI_MAX)
                 u_rx = zero[None]
+            P = self.filter.cov(R)[None]
             t_new = self.t + lost
         # x̂ᵀQx̂ and Tr(QP) of the slot's prior (wncs.cost.cost_parts, unbatched): finite
         # exactly when every entry of x̂ and P is (and the sums do not overflow)
@@ -435,7 +450,8 @@ class PlantController:
         if not (math.isfinite(state_cost) and math.isfinite(est_cost)):
             errors = self._failed(errors, "estimator",
                                   FloatingPointError("estimate is not finite"))
-            x_hat, P = self.x_hat, self.P  # the last prior (finite: it passed this check)
+            # the last prior (finite: it passed this check)
+            x_hat, P, R, diverged = self.x_hat, self.P, self.R, self.diverged
             x0 = x_hat[0]
             state_cost = float(x0 @ sc.Q @ x0)
             est_cost = float(np.einsum("ij,ji->", sc.Q, P[0]))
@@ -443,7 +459,7 @@ class PlantController:
         obs = Observation(t=np.array([t_new]), x_hat=x_hat, P=P, u_prev=u_rx, csi=G[None],
                           aoi=aoi)
         return Opened(s, raw, req, t_recv, t1 - t0, missed, t_new, saved, obs, state_cost,
-                      est_cost, errors)
+                      est_cost, errors, diverged, R)
 
     def abandon(self, op: Opened) -> None:
         """Undo what :meth:`begin` did to the scheduler memory and the policy stream."""
@@ -471,6 +487,11 @@ class PlantController:
         obs = op.obs
         self.x_hat, self.P, self.u_prev, self.aoi, self.t = (
             obs.x_hat, obs.P, obs.u_prev, obs.aoi, op.t_new)
+        if op.R is not None:
+            self.R = op.R
+        if op.diverged != self.diverged:
+            self.diverged = op.diverged
+            self.metrics.diverged.labels(self.id).set(1.0 if op.diverged else 0.0)
         self.D_prev, self.u_prev_tx, self.decider = dec.D, dec.u, dec.by
         self.by_fallback, self.last_policy = dec.fallback, dec.name
         self.slot = op.slot
@@ -607,6 +628,7 @@ class PlantController:
             "x_hat": self.x_hat[0].tolist(),
             "P": self.P[0].tolist(),
             "u_prev": self.u_prev[0].tolist(),
+            "diverged": self.diverged,
             "policy": name,
             "fallback": name != self.config.policy,
             "last_reply": None if self.last_reply is None else json.loads(self.last_reply),
@@ -642,6 +664,8 @@ class PlantController:
                 "t": self.t,
                 "x_hat": self.x_hat[0].tolist(),
                 "P": self.P[0].tolist(),
+                "R": self.R.tolist(),
+                "diverged": self.diverged,
                 "u_prev": self.u_prev[0].tolist(),
                 "aoi": self.aoi[0].tolist(),
                 "channels": None if self.D_prev is None
@@ -669,6 +693,12 @@ class PlantController:
         self.t = int(st["t"])
         self.x_hat = np.asarray(st["x_hat"], dtype=np.float64).reshape(1, sc.K)
         self.P = np.asarray(st["P"], dtype=np.float64).reshape(1, sc.K, sc.K)
+        # the factor the filter carried; a file written before it was kept: from P
+        R = st.get("R")
+        self.R = (self.filter.factor(self.P[0]) if R is None
+                  else np.asarray(R, dtype=np.float64).reshape(sc.K, sc.K))
+        self.diverged = bool(st.get("diverged", False))
+        self.metrics.diverged.labels(self.id).set(1.0 if self.diverged else 0.0)
         self.u_prev = np.asarray(st["u_prev"], dtype=np.float64).reshape(1, sc.N)
         self.aoi = np.asarray(st["aoi"], dtype=np.int64).reshape(1, sc.D)
         ch = st["channels"]

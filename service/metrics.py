@@ -107,6 +107,11 @@ class Metrics:
             "wncs_fallback_active", "1 while the plant answers with the fallback", ["plant"],
             registry=r,
         )
+        self.diverged = Gauge(
+            "wncs_plant_diverged", "1 while the plant's estimator is held at its bound "
+            "(uncertainty past what float64 carries; see docs/model.md)", ["plant"],
+            registry=r,
+        )
         self.step_errors = Counter(
             "wncs_step_errors_total", "Step stages that raised; the slot was answered by the "
             "fallback (stage: estimator, observe, policy, matching, reply, fallback)",
@@ -139,7 +144,7 @@ class Metrics:
         self.times.plants.pop(plant_id, None)
         for m in (self.replays, self.conflicts, self.rejected, self.missed,
                   self.deadline_misses, self.fallback_steps, self.fallback_active,
-                  self.step_errors, self.zenoh_dropped):
+                  self.diverged, self.step_errors, self.zenoh_dropped):
             m.remove_by_labels({"plant": plant_id})
 
     def plant(self, plant_id: str):

@@ -289,6 +289,8 @@ class PlantState(BaseModel):
     x_hat: list[float] = Field(description="x̂(slot), the prior the last reply was decided from.")
     P: list[list[float]]
     u_prev: list[float] = Field(description="u_rx(slot−1).")
+    diverged: bool = Field(False, description="True while the estimator is held at its "
+                           "bound (docs/model.md, estimator numerics).")
     policy: str
     fallback: bool
     last_reply: StepReply | None

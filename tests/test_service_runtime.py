@@ -383,7 +383,7 @@ def test_a_stage_that_raises_is_answered_and_the_next_slot_steps(registry, monke
     for s in range(3):
         (body, _), _ = step_(ctl, s, batched)
         reps[ctl] = json.loads(body)
-    before = ctl.x_hat[0].copy(), ctl.P[0].copy(), ctl.u_prev_tx.copy()
+    before = ctl.x_hat[0].copy(), ctl.R.copy(), ctl.u_prev_tx.copy()
     acked_prev = ctl.D_prev.copy()
     expect = _inject(monkeypatch, ctl, stage)
     (body, stepped), (req, raw) = step_(ctl, 3, batched)
@@ -395,23 +395,24 @@ def test_a_stage_that_raises_is_answered_and_the_next_slot_steps(registry, monke
         assert rep["commands"] == []
     assert np.isfinite([rep["estimate"]["state_cost"], rep["estimate"]["estimation_cost"]]).all()
     # the best estimate left: predict only when the update raised, the prior when both did
-    x_prev, P_prev, u_tx = before
+    x_prev, R_prev, u_tx = before
+    P_prev = R_prev @ R_prev.T
     acks = req.acks
     u1 = np.where(np.isin(np.arange(N), acks), u_tx, 0.0)
     ref = type(ctl.filter)(SC.A, SC.B, SC.C, SC.V, SC.W)
     if stage == "estimator":
-        want = ref.predict(x_prev, P_prev, u1)
+        want = ref.predict(x_prev, R_prev, u1)
         np.testing.assert_allclose(ctl.x_hat[0], want[0], rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(ctl.P[0], want[1], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(ctl.P[0], ref.cov(want[1]), rtol=1e-12, atol=1e-12)
     elif stage == "estimator+predict":
         np.testing.assert_array_equal(ctl.x_hat[0], x_prev)
-        np.testing.assert_array_equal(ctl.P[0], P_prev)
+        np.testing.assert_allclose(ctl.P[0], P_prev, rtol=1e-14, atol=0)
     else:
         y = np.zeros(M)
         received = np.zeros(M, dtype=bool)
         for m in req.measurements:
             y[m.sensor], received[m.sensor] = m.value, True
-        want = ref.step(x_prev, P_prev, y, received, u1)
+        want = ref.step(x_prev, R_prev, y, received, u1)
         np.testing.assert_allclose(ctl.x_hat[0], want[0], rtol=1e-12, atol=1e-12)
     assert acked_prev.shape == (D, L)
     assert set(_errors(registry, pid)) == expect
