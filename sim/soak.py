@@ -445,27 +445,31 @@ def _relay_main(endpoint: str) -> int:
 # --------------------------------------------------------------------------- chaos runs
 
 
-def log_errors(path) -> list[str]:
-    """The records of a service log that report an error (ERROR or CRITICAL, or a
-    traceback outside a record), each with the lines that follow it up to the next
-    record (its traceback)."""
+def log_errors(path, keep: int = 100) -> tuple[int, list[str]]:
+    """How many records of a service log report an error (ERROR or CRITICAL, or a traceback
+    outside a record), and the first ``keep`` of them, each with the lines that follow it
+    up to the next record (its traceback). Read line by line: a log may be large."""
+    n, out, cur, in_error = 0, [], None, False
     try:
-        lines = Path(path).read_text(errors="replace").splitlines()
+        with open(path, errors="replace") as f:
+            for ln in f:
+                ln = ln.rstrip("\n")
+                record = ln[:4].isdigit() and ln[4:5] == "-"  # '2026-…': a logger record
+                # a traceback belongs to the error record before it; after any other line
+                # it is an error of its own (an exception nobody logged)
+                if record or (ln.startswith("Traceback") and not in_error):
+                    if cur is not None and len(out) < keep:
+                        out.append("\n".join(cur))
+                    in_error = not record or " ERROR " in ln or " CRITICAL " in ln
+                    n += in_error
+                    cur = [ln] if in_error and len(out) < keep else None
+                elif cur is not None:
+                    cur.append(ln)
     except OSError:
-        return []
-    out, cur = [], None
-    for ln in lines:
-        record = ln[:4].isdigit() and ln[4:5] == "-"  # '2026-…': a record of the logger
-        if record or ln.startswith("Traceback"):
-            if cur is not None:
-                out.append("\n".join(cur))
-            bad = not record or " ERROR " in ln or " CRITICAL " in ln
-            cur = [ln] if bad else None
-        elif cur is not None:
-            cur.append(ln)
-    if cur is not None:
+        return 0, []
+    if cur is not None and len(out) < keep:
         out.append("\n".join(cur))
-    return out
+    return n, out
 
 
 def _distinct(records: list[str], n: int = 3, tail: int = 12) -> list[str]:
@@ -537,7 +541,7 @@ def kill_restart(transport: str, sc, workdir: Path, *, plants: int = 3, slot_ms:
                      f"{after} usable replies per plant from the restarted service")
         drv.stop()
         out = {"plants": {}, "down_s": t_back - t_kill, "every": every,
-               "log_errors": log_errors(workdir / "service-2.log"),
+               "log_errors": log_errors(workdir / "service-2.log")[1],
                "totals": totals(merge_buckets([drv.tally.packed()]))}
         for p in ids:
             new = [r for r in drv.tally.replies[p] if r[1] >= t_kill]
@@ -597,7 +601,7 @@ def relay_restart(sc, workdir: Path, *, plants: int = 3, slot_ms: float = 10.0,
         drv.stop()
         http = HttpTransport(svc.url)
         out = {"plants": {}, "down_s": t_back - t_kill,
-               "log_errors": log_errors(workdir / "service.log"),
+               "log_errors": log_errors(workdir / "service.log")[1],
                "state_slots": {p: http.state(p).get("slot") for p in ids},
                "totals": totals(merge_buckets([drv.tally.packed()]))}
         for p in ids:
@@ -728,7 +732,7 @@ def soak(transport: str, plants: int, minutes: float, slot_ms: float, scenario_p
         raw = _traffic(transport, plants, duration, slot_ms, sc, scenario_path,
                        _spec(sc, policy, seed, slot_ms), url, connect, service_pid, workers,
                        sample_s, token, log)
-        errs = log_errors(log_path) if log_path else None
+        n_errs, errs = log_errors(log_path) if log_path else (None, None)
     finally:
         if svc is not None:
             svc.stop()
@@ -742,7 +746,7 @@ def soak(transport: str, plants: int, minutes: float, slot_ms: float, scenario_p
                 "workers": raw["workers"], "warmup_s": warmup,
                 "service": "started by the soak" if svc is not None else "given (--url)",
                 "state_every": (state_every or None) if svc is not None else None,
-                "service_log_errors": None if errs is None else len(errs),
+                "service_log_errors": n_errs,
                 "service_log_excerpt": None if errs is None else _distinct(errs)})
     return res
 
