@@ -273,8 +273,14 @@ class PlantSummary(BaseModel):
     scenario: str
     scenario_hash: str
     policy: str
-    fallback: bool
-    fallback_reason: str | None
+    fallback: bool = Field(description="True when the plant's own policy does not answer now.")
+    fallback_reason: str | None = Field(description="Why not (missing, corrupt, mismatched, "
+                                        "failing, or loss rates not ready).")
+    answering: str = Field(description="The policy that answers the next slot.")
+    fallback_policy: str = Field(description="The plant's fallback: the best model-free "
+                                 "policy stored for its scenario, else sa_aoi+sa_lqr.")
+    loss_rates: str | None = Field(description="stored, estimating, estimated, 'failed: …', "
+                                   "or null where the policy needs none.")
     slot_ms: float
     K: int
     M: int
