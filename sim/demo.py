@@ -3,8 +3,9 @@
 Starts ``python -m service`` with the zenoh front on free loopback ports, runs
 the harness for ``slots`` slots at ``slot_ms`` over HTTP and over zenoh with the
 default plant's policy (``gca``: the shipped actor, or its fallback when no
-model is shipped), then ``csi_greedy+lqr`` (the fallback) and ``sa_aoi+sa_lqr`` (the
-strong heuristic) on the same seed for comparison,
+model is shipped), then the scenario's fallback (the best model-free policy stored for it,
+what gca answers with when its model cannot) and ``csi_greedy+lqr`` (the paper's
+benchmark) on the same seed for comparison,
 prints J and the latency percentiles, and stops the service.
 
 The zenoh run carries each slot as ``frames`` says: every device on its own key
@@ -18,6 +19,7 @@ and the client's, the ACL) and listens on tls/ when a certificate is given.
 
 from __future__ import annotations
 
+from service.runtime import fallback_name, read_calibration
 from wncs.scenario import load
 
 from .harness import Harness, summary
@@ -44,13 +46,14 @@ def main(scenario: str = "L5-N5-M5", slots: int = 1000, slot_ms: float = 10.0,
     check_frames(frames, encoding)
     sc = load(scenario_path(scenario))
     model = MODELS / f"gca-{sc.name}.onnx"
+    fallback = fallback_name(read_calibration(MODELS / "loss_rates.json", sc))
     auth = auth or ZenohAuth()
     secured = auth.service_args()  # raises for options that cannot start a service
     zport = free_port()
     endpoint = f"{auth.scheme}/127.0.0.1:{zport}"
     print(f"starting the service (HTTP and zenoh {endpoint}"
           f"{', secured by the zenoh options given' if secured else ''}); model {model.name}: "
-          f"{'shipped' if model.exists() else 'not shipped, gca falls back to csi_greedy+lqr'}")
+          f"{'shipped' if model.exists() else 'not shipped'}; fallback {fallback}")
     rows = []
     over = frames if frames == "per-device" else f"{encoding} frames"
     with ServiceProcess(free_port(), ["--zenoh", "--listen", endpoint, *secured]) as svc:
@@ -59,8 +62,8 @@ def main(scenario: str = "L5-N5-M5", slots: int = 1000, slot_ms: float = 10.0,
             (f"gca over zenoh ({over})", "gca",
              ZenohTransport(endpoint, create_url=svc.url, auth=auth, frames=frames,
                             encoding=encoding), True),
+            (f"{fallback} (fallback) over HTTP", fallback, HttpTransport(svc.url), False),
             ("csi_greedy+lqr over HTTP", "csi_greedy+lqr", HttpTransport(svc.url), False),
-            ("sa_aoi+sa_lqr over HTTP", "sa_aoi+sa_lqr", HttpTransport(svc.url), False),
         ):
             rep = _drive(sc, tr, policy, slots, slot_ms, seed, zenoh=z)
             rows.append((label, rep))
