@@ -965,8 +965,9 @@ def _render(r: dict) -> list[str]:
 
 
 def write_report(res: dict, path: str, command: str) -> dict:
-    """Put this run into ``path``'s JSON (``.json`` beside it, one entry per transport) and
-    render every entry into ``path`` (Markdown); returns the entry."""
+    """Put this run into ``path``'s JSON (``.json`` beside it, one entry per transport and
+    plant count, ``"http-20"``) and render every entry into ``path`` (Markdown); returns the
+    entry."""
     import datetime
     import platform
 
@@ -985,7 +986,7 @@ def write_report(res: dict, path: str, command: str) -> dict:
              "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python "
                         f"{platform.python_version()}; service and load generator on the "
                         "same machine, loopback", **res}
-    doc[res["transport"]] = entry
+    doc[f"{res['transport']}-{res['plants']}"] = entry
     jp.write_text(json.dumps(doc, indent=1) + "\n")
     lines = ["# Soak", "",
              "Paced traffic of many plants against one service for many minutes "

@@ -109,7 +109,7 @@ def test_short_soak_reports_every_figure_and_nothing_errored(tmp_path, transport
     assert rep["p99_drift_ms"] == pytest.approx(lw["p99_ms"] - fw["p99_ms"])
     assert len(rep["series"]) >= 20 and sum(w["steps"] for w in rep["series"]) == rep["steps"]
     # the report: the JSON keeps the command, date and commit; the Markdown renders it
-    doc = json.loads(out.with_suffix(".json").read_text())[transport]
+    doc = json.loads(out.with_suffix(".json").read_text())[f"{transport}-2"]
     assert doc["command"].startswith("python -m sim soak --transport " + transport)
     assert doc["date"] and "commit" in doc["git"] and doc["steps"] == rep["steps"]
     text = out.read_text()
