@@ -65,7 +65,8 @@ log = logging.getLogger("service.controller")
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}$")
 SHIPPED_LOSS_RATES = Path(__file__).resolve().parents[1] / "models" / "loss_rates.json"
 SNAPSHOT_VERSION = 1
-GAP_HELD = 1000  # lost slots propagated after the estimator's bound took hold
+GAP_HELD = 50  # lost slots propagated after the estimator's bound took hold
+GAP_MAX = 10_000  # lost slots of one gap propagated at most (a stable plant is stationary)
 AOI_MAX = 2**62  # AoI stops counting here (int64)
 RUN_ENDS_AFTER = 100  # slots without a stage failing that end its run of failures (logging)
 
@@ -426,12 +427,12 @@ class PlantController:
                 xe = x_hat[0]
                 try:
                     held = 0
-                    for _ in range(missed):
+                    # a gap of 2⁶² slots must return: at most GAP_MAX lost slots are
+                    # propagated, and none once the bound has held for GAP_HELD (a
+                    # saturated estimate carries no information); the rest are counted
+                    for _ in range(min(missed, GAP_MAX)):
                         xe, R, d = self.filter.predict(xe, R, zero)
                         diverged |= d
-                        # a saturated estimate carries no information: once the bound
-                        # has held for GAP_HELD slots, the rest of the gap is counted
-                        # but not propagated (a gap of 2⁶² slots would never return)
                         held = held + 1 if d else 0
                         if held >= GAP_HELD:
                             break

@@ -348,3 +348,29 @@ def test_300_slots_without_sensor_packets_then_packets_again(name, policy):
     f.state()
     assert_recovered(f, name, policy)
     assert step_errors(svc) == {}
+
+
+@pytest.mark.parametrize("name", ["L5-N5-M5", "L20-N20-M20"])
+def test_a_gap_of_2_62_slots_is_answered_in_its_slot_and_the_plant_recovers(name):
+    """One request 2⁶² slots after the last: answered at once (the gap is propagated until
+    the estimator's bound has held, the rest counted), finite, `diverged` while the bound
+    holds, and normal traffic brings the estimate back: `diverged` off, Tr(QP) recovered."""
+    from service.controller import GAP_HELD, GAP_MAX
+
+    svc = InprocService()
+    f = Field(svc, "p", name, "sa_aoi+sa_lqr", 0)
+    for _ in range(WARMUP):
+        f.step()
+    calls = []
+    real = svc.plants.get("p").filter.predict
+    svc.plants.get("p").filter.predict = lambda *a: calls.append(1) or real(*a)
+    body, csi, _ = f.next_body(gap=2**62)  # the true plant is not moved through 2⁶² slots
+    rep = svc.step("p", body)
+    assert rep["missed_slots"] == 2**62 and _finite(rep)
+    f.rep, f.G, f.body, f.slot = rep, csi, body, body["slot"]
+    assert rep["diverged"] is True and svc.state("p")["diverged"] is True
+    assert GAP_HELD <= len(calls) <= GAP_MAX  # stopped where the bound held, not at 2⁶²
+    f.state()
+    assert_recovered(f, name, "sa_aoi+sa_lqr")
+    assert f.rep["diverged"] is False and svc.state("p")["diverged"] is False
+    assert step_errors(svc) == {}
