@@ -14,6 +14,24 @@ from sim.service_proc import free_port  # noqa: F401 - shared with the service t
 ROOT = PACKAGE_ROOT
 
 
+def deployable(sc) -> list[str]:
+    """The policies a plant of ``sc`` can run: the baselines and references whose design
+    converges with the stored loss rates (persistent+modified_lqr does not at any
+    shipped scale), and gca."""
+    from service.runtime import read_loss_rates
+    from wncs.policies import BENCHMARKS, PolicyError, make_policy
+
+    rates = read_loss_rates(ROOT / "models/loss_rates.json", sc)
+    out = []
+    for name in [*BENCHMARKS, "sa_aoi+sa_lqr", "voi+sa_lqr", "alt_aoi+sa_lqr"]:
+        try:
+            make_policy(name, sc, rates)
+            out.append(name)
+        except PolicyError:
+            pass
+    return [*out, "gca"]
+
+
 def make_app(**overrides):
     """A fresh app whose settings are ``Settings(**overrides)`` (lifespan not run yet)."""
     settings = Settings(**overrides)

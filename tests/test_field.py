@@ -29,12 +29,11 @@ from hypothesis import HealthCheck, Phase, given, note, settings
 from hypothesis import strategies as st
 from prometheus_client import generate_latest
 from pydantic import ValidationError
+from service_helpers import deployable as shared_deployable
 
 from service.config import PACKAGE_ROOT
 from service.errors import BadInputError, SlotConflictError
 from service.inproc import InprocService
-from service.runtime import read_loss_rates
-from wncs.policies import BENCHMARKS, PolicyError, make_policy
 from wncs.scenario import load
 
 ROOT = PACKAGE_ROOT
@@ -55,18 +54,7 @@ def scenario(name):
 
 @functools.cache
 def deployable(name) -> list[str]:
-    """The baselines and references whose design converges for the scenario with its
-    stored loss rates (persistent+modified_lqr does not at any shipped scale), and gca."""
-    sc = scenario(name)
-    rates = read_loss_rates(ROOT / "models/loss_rates.json", sc)
-    out = []
-    for p in [*BENCHMARKS, "sa_aoi+sa_lqr", "voi+sa_lqr", "alt_aoi+sa_lqr"]:
-        try:
-            make_policy(p, sc, rates)
-            out.append(p)
-        except PolicyError:
-            pass
-    return [*out, "gca"]
+    return shared_deployable(scenario(name))
 
 
 def _finite(obj) -> bool:

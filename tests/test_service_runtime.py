@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from prometheus_client import generate_latest
-from service_helpers import ROOT, csi_rows, make_app, outcome, tiny_actor
+from service_helpers import ROOT, csi_rows, deployable, make_app, outcome, tiny_actor
 
 from service.controller import Plants, step_batch
 from service.errors import BadInputError, SlotConflictError
@@ -30,7 +30,7 @@ from service.schemas import PlantConfig, StepRequest
 from wncs.calibration import FALLBACKS, deliveries, loss_rates
 from wncs.mappings import success_weights
 from wncs.matching import assign, split
-from wncs.policies import BENCHMARKS, LOSS_AWARE_SCHEDULERS, PolicyError, make_policy
+from wncs.policies import LOSS_AWARE_SCHEDULERS, PolicyError, make_policy
 from wncs.scenario import load
 
 SC = load(ROOT / "scenarios/L5-N5-M5.json")
@@ -250,22 +250,6 @@ def test_wncs_loss_rates_equal_the_simulated_plant(small_scenario, sched):
 
 
 # --------------------------------------------------------------------------- fault injection
-
-
-
-def deployable(sc) -> list[str]:
-    """The policies a plant of ``sc`` can run: the baselines and references whose design
-    converges with the stored loss rates (persistent+modified_lqr does not at any
-    shipped scale), and gca."""
-    rates = read_loss_rates(ROOT / "models/loss_rates.json", sc)
-    out = []
-    for name in [*BENCHMARKS, "sa_aoi+sa_lqr", "voi+sa_lqr", "alt_aoi+sa_lqr"]:
-        try:
-            make_policy(name, sc, rates)
-            out.append(name)
-        except PolicyError:
-            pass
-    return [*out, "gca"]
 
 
 DEPLOYABLE = deployable(SC)
