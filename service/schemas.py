@@ -1,11 +1,16 @@
 """Request and reply bodies of the HTTP and zenoh fronts (SPEC §5).
 
-Structure (types, ranges, unknown fields, NaN/inf) is checked here by pydantic on
-the raw body; the checks that need the plant (shapes, index ranges, devices that
+Structure (types, ranges, unknown fields, NaN/inf) is checked here on the raw body;
+the checks that need the plant (shapes, index ranges, devices that
 were scheduled) live in :mod:`service.controller`. The JSON Schema of each body
 says what the server accepts (schemathesis holds the two together,
 ``tests/test_contract.py``); a bound that the service enforces further in (gains
 > 0, distinct ACKs) is written into the schema beside the type.
+
+The slot path parses a ``/step`` body with :func:`parse_step`: msgspec into
+:class:`StepBody`, and, where msgspec refuses, pydantic's :class:`StepRequest`, which
+names every field at fault in the 422 and is the schema of the OpenAPI document. Both
+accept the same bodies (``tests/test_step_parse.py``).
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
+import msgspec
 from pydantic import (
     AllowInfNan,
     BaseModel,
@@ -138,6 +144,82 @@ class StepRequest(_Strict):
         default_factory=list, json_schema_extra={"uniqueItems": True},
         description="Actuators whose slot s−1 command arrived (distinct, scheduled in s−1).",
     )
+
+
+    def __eq__(self, other):
+        # a replay parsed on the fast path against a request restored or built here
+        if isinstance(other, StepBody):
+            return StepBody.of(self) == other
+        return super().__eq__(other)
+
+
+_DBL_MAX = 1.7976931348623157e308
+_FastFinite = Annotated[float, msgspec.Meta(ge=-_DBL_MAX, le=_DBL_MAX)]  # refuses inf, NaN
+_FastIndex = Annotated[int, msgspec.Meta(ge=0)]
+
+
+class MeasurementBody(msgspec.Struct, forbid_unknown_fields=True):
+    """A :class:`Measurement` on the fast path."""
+
+    sensor: _FastIndex
+    value: _FastFinite
+
+
+class StepBody(msgspec.Struct, forbid_unknown_fields=True):
+    """A :class:`StepRequest` on the fast path: the same fields, read the same way by the
+    controller; equal to another (or to a StepRequest) with the same content."""
+
+    slot: Annotated[int, msgspec.Meta(ge=0, le=SLOT_MAX)]
+    csi: list[list[_FastFinite]]
+    measurements: list[MeasurementBody] = []
+    acks: list[_FastIndex] = []
+
+    def __eq__(self, other):
+        if isinstance(other, StepRequest):
+            other = StepBody.of(other)
+        if not isinstance(other, StepBody):
+            return NotImplemented
+        return (self.slot == other.slot and self.csi == other.csi
+                and self.measurements == other.measurements and self.acks == other.acks)
+
+    def model_dump(self) -> dict:
+        """The body as StepRequest.model_dump writes it (a snapshot's ``last_request``)."""
+        return msgspec.to_builtins(self)
+
+    @classmethod
+    def of(cls, req: StepRequest) -> StepBody:
+        return cls(req.slot, req.csi,
+                   [MeasurementBody(m.sensor, m.value) for m in req.measurements],
+                   list(req.acks))
+
+
+_STEP_JSON = msgspec.json.Decoder(StepBody)
+
+
+def parse_step(raw: bytes) -> StepBody:
+    """The /step body of ``raw`` (JSON bytes).
+
+    msgspec parses what it accepts; anything it refuses goes to pydantic, which either
+    raises the ValidationError of the 422 or accepts a spelling msgspec does not (an
+    index written ``17.0``).
+
+    Raises
+    ------
+    pydantic.ValidationError
+        The body is not a /step body.
+    """
+    try:
+        return _STEP_JSON.decode(raw)
+    except (msgspec.ValidationError, msgspec.DecodeError):
+        return StepBody.of(StepRequest.model_validate_json(raw))
+
+
+def step_of(body: dict) -> StepBody:
+    """The /step body of a dict (what ``json.loads`` gives of one), as :func:`parse_step`."""
+    try:
+        return msgspec.convert(body, StepBody)
+    except msgspec.ValidationError:
+        return StepBody.of(StepRequest.model_validate(body))
 
 
 class Command(BaseModel):

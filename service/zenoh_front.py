@@ -43,7 +43,7 @@ from pydantic import AllowInfNan, BaseModel, ConfigDict, Strict, ValidationError
 from .config import ZenohSettings
 from .controller import step_batch
 from .errors import BadInputError, PlantNotFoundError, SlotConflictError
-from .schemas import Gain, Measurement, Slot, StepRequest
+from .schemas import Gain, Measurement, Slot, StepBody, StepRequest, parse_step, step_of
 from .zenoh_frames import DOWNLINK_BINARY, UPLINK_BINARY, FrameError, encode_downlink, uplink_parts
 from .zenoh_security import service_config
 
@@ -442,14 +442,14 @@ class ZenohFront:
                         encoding=_ENC_JSON)
 
 
-def _request(payload: bytes, binary: bool) -> StepRequest:
-    """The /step body of an uplink or a query: JSON parsed by pydantic as HTTP parses it,
-    or the binary layout (:func:`service.zenoh_frames.uplink_parts`) validated by the same
-    model (faster than ``model_construct``, and the same checks as JSON)."""
+def _request(payload: bytes, binary: bool) -> StepBody:
+    """The /step body of an uplink or a query: JSON parsed as HTTP parses it
+    (:func:`service.schemas.parse_step`), or the binary layout
+    (:func:`service.zenoh_frames.uplink_parts`) given the same checks as JSON."""
     if not binary:
-        return StepRequest.model_validate_json(payload)
+        return parse_step(payload)
     s, csi, sensors, values, acks = uplink_parts(payload)
-    return StepRequest.model_validate(
+    return step_of(
         {"slot": s, "csi": csi, "acks": acks,
          "measurements": [{"sensor": m, "value": v} for m, v in zip(sensors, values, strict=True)]})
 

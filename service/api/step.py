@@ -1,8 +1,9 @@
 """POST /step and POST /v1/plants/{plant_id}/step: the slot path.
 
-The body is parsed by pydantic straight from the raw bytes
-(``model_validate_json``), several times faster than FastAPI's json-module
-parse at 20×20×20, and the reply is written once and replayed as bytes.
+The body is parsed straight from the raw bytes by msgspec
+(:func:`service.schemas.parse_step`), pydantic writing the 422 of a body that msgspec
+refuses (``benchmarks/step_parse.py`` measures the two), and the reply is written
+once and replayed as bytes.
 
 :func:`handle_steps` is the whole route: token, parse, step, error mapping, for
 the requests that :class:`StepBatcher` gathered from one event-loop iteration
@@ -25,7 +26,7 @@ from pydantic import ValidationError
 
 from ..controller import step_batch
 from ..errors import PlantNotFoundError
-from ..schemas import PLANT_ID, StepReply, StepRequest
+from ..schemas import PLANT_ID, StepReply, parse_step
 from . import replies
 from .deps import SECURITY, Services, authorized, services_of
 
@@ -92,7 +93,7 @@ def handle_steps(svc: Services, requests) -> list[tuple[int, bytes, list]]:
             out[i] = _error(*replies.refusal(e))
             continue
         try:
-            req = StepRequest.model_validate_json(raw)
+            req = parse_step(raw)
         except ValidationError as e:
             svc.metrics.rejected.labels(plant_id).inc()
             out[i] = _error(422, validation_errors(e))
