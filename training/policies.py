@@ -131,7 +131,9 @@ class Actor(nn.Module):
         :func:`solve_plan`);
         ``turns`` (with the ``alt`` prior) the same solve over the actuators alt_aoi
         schedules, which the graph computes exactly from the AoI and κ̂ (owed a
-        command and a channel with κ̂ > 0.5), plus the gain residual of ``gain``.
+        command and a channel with κ̂ > 0.5), plus the gain residual of ``gain``; the
+        mask is binary, so the solve runs on the Jacobi-scaled system
+        (:func:`jacobi_scaled`), which needs fewer steps.
     cascade : bool
         The control branch sees [features, a_com] (gradient flows into the scheduling branch).
     shared : bool
@@ -192,8 +194,10 @@ class Actor(nn.Module):
         # constants of the graph's solve, fixed by Gs here (a state_dict carries the same Gs);
         # I as a buffer is a graph constant, torch.eye(n) in forward an EyeLike at run time
         self.register_buffer("eye_n", torch.eye(N), persistent=False)
+        # ``turns`` solves the Jacobi-scaled system (:func:`jacobi_scaled`), ``subset`` Gs's own
         self.solve_c, self.solve_iters = (
-            solve_plan(subset[0], binary=control_output == "turns")
+            solve_plan(jacobi_scaled(subset[0])[0] if control_output == "turns" else subset[0],
+                       binary=control_output == "turns")
             if control_output in ("subset", "turns") else (0.0, 0))
         self.sched_logits = None  # last predicted schedule logits (subset), for the aux loss
         n_ctrl = {"gain": N * K, "turns": N * K, "fixed": 0,
@@ -298,11 +302,15 @@ class Actor(nn.Module):
             if co == "subset":
                 self.sched_logits = h[:, :N]
                 p, h = torch.sigmoid(h[:, :N]), h[:, N:]
-            else:
+                z = newton_schulz_solve(_masked_system(self.Gs, p, self.eye_n),
+                                        p * (x_hat @ self.Hs.T), self.solve_c,
+                                        self.solve_iters, self.eye_n)
+            else:  # binary p: the Jacobi-scaled system, z = z̃ / d (z̃ is 0 off the set)
                 p = mask
-            z = newton_schulz_solve(_masked_system(self.Gs, p, self.eye_n),
-                                    p * (x_hat @ self.Hs.T), self.solve_c, self.solve_iters,
-                                    self.eye_n)
+                d = torch.sqrt(torch.diagonal(self.Gs))
+                Gt, Ht = self.Gs / (d[:, None] * d[None, :]), self.Hs / d[:, None]
+                z = newton_schulz_solve(_masked_system(Gt, p, self.eye_n), p * (x_hat @ Ht.T),
+                                        self.solve_c, self.solve_iters, self.eye_n) / d
             dF = self.g_scale * torch.tanh(h.reshape(-1, N, K))
             return -z - torch.einsum("bnk,bk->bn", dF, x_hat)
         return -x_hat @ self.F.T  # fixed
@@ -313,6 +321,23 @@ def _masked_system(Gs, p, eye=None):
     rows elsewhere (wncs.lqr.SubsetGain); no diag_embed, which ONNX opset 17 lacks."""
     eye = torch.eye(Gs.shape[0], dtype=p.dtype) if eye is None else eye
     return p[:, :, None] * Gs[None] * p[:, None, :] + (1.0 - p)[:, :, None] * eye[None]
+
+
+def jacobi_scaled(Gs) -> tuple[np.ndarray, np.ndarray]:
+    """(G̃, d): G̃ = D⁻¹ Gs D⁻¹ with D = diag(d), d = √diag(Gs), a unit diagonal.
+
+    For binary p, with Dp = diag(p ⊙ d + 1 − p), Dp⁻¹ M(p) Dp⁻¹ = M̃(p), the masked system
+    of G̃ (the set's block scaled, identity rows elsewhere), and Dp⁻¹ b = p ⊙ (b / d) for
+    b = p ⊙ h, so M(p)⁻¹ b = M̃(p)⁻¹ (p ⊙ h / d) / d: the masked system of G̃ has the
+    spectrum bounds of :func:`masked_spectrum` with G̃'s eigenvalues, a smaller
+    condition number for the shipped systems (31, 22, 53 against 44, 74, 107 at L10,
+    L15, L20), hence fewer Newton–Schulz steps.
+    """
+    Gs = np.asarray(Gs, dtype=np.float64)
+    d = np.sqrt(np.diag(Gs))
+    if not np.all(d > 0):
+        raise ValueError("Gs must have a positive diagonal; check that R is positive definite")
+    return Gs / np.outer(d, d), d
 
 
 def masked_spectrum(Gs, binary: bool) -> tuple[float, float]:

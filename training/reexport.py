@@ -1,7 +1,7 @@
 """Re-export a shipped actor with the current graph code, without retraining.
 
 ``python -m training.reexport MODEL.onnx --out NEW.onnx [--episodes 16] [--rtol 1e-4]
-[--measure]``
+[--measure [--measure-episodes 100]]``
 
 A shipped model's run directory and checkpoint may be gone; its ONNX file still holds
 the training config (metadata ``config``) and the trained parameters (initializers
@@ -11,10 +11,13 @@ stored loss rates, the input scales and the teacher from the model — the param
 and it is exported with :func:`training.export.export_actor`, every metadata key kept
 and ``reexported_from_sha256``, ``reexport_git_commit`` and ``solver`` added.
 Nothing is written unless the rebuilt actor, and then the new file, reproduce the old
-graph on states of the old model's own rollouts and on random states: a_com and
-a_ctrl within ``rtol`` and, for the ``turns`` output, the same actuator mask.
-``--measure`` then prints node counts, batch-1 latencies and the SPEC §2 J of both.
-It must not change a trained parameter.
+graph on states of the old model's own rollouts, on random states and on edge cases
+(tiny, zero and huge gains, P = 0): a_com and a_ctrl within ``rtol`` and, for the
+``turns`` output, the same actuator mask. ``--measure`` then prints node counts, the
+SPEC §2 J of both with the paired difference, and how many schedules agree
+(latency: ``benchmarks/actor_cost.py``). It must not change a trained parameter; a
+file written by :mod:`training.export` holds them verbatim and can be re-exported in
+turn.
 """
 
 from __future__ import annotations
@@ -25,19 +28,21 @@ import json
 import math
 import os
 import sys
-import time
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import onnx
 import torch
 from onnx import numpy_helper
+from torch import nn
 
 from sim.calibrate import load_loss_rates
 from sim.env import EVAL, BatchedEnv, run_policy
 from sim.evaluate import evaluate_policy, paired
 from sim.onnx_policy import INPUTS, OnnxPolicy
 from sim.paths import scenario_path
+from wncs.mappings import assign
 from wncs.modelmeta import check_model_metadata
 from wncs.policies import Observation
 from wncs.scenario import load
@@ -45,10 +50,8 @@ from wncs.scenario import load
 from .algos import make_algorithm
 from .builder import base_gains, build_actor
 from .config import TrainConfig
-from .export import export_actor, git_commit
+from .export import DEAD_KEY, MASK, SCALES_KEY, export_actor, git_commit, with_outputs
 from .policies import Actor
-
-MASK = "turn_mask"  # the extra graph output of :func:`with_mask_output`
 
 
 class ReexportError(ValueError):
@@ -81,9 +84,12 @@ def model_teacher(cfg: TrainConfig, sc, meta: dict) -> str:
     return teacher
 
 
-def stored_scales(arrays: dict) -> dict:
+def stored_scales(arrays: dict, meta: dict | None = None) -> dict:
     """The input scales of the in-graph normalisation, from the model's initializers (they
-    come from a heuristic run that is not rerun here)."""
+    come from a heuristic run that is not rerun here), or its metadata ``input_scales``
+    where no live branch of the graph reads them."""
+    if meta and SCALES_KEY in meta:
+        return {k: float(v) for k, v in json.loads(meta[SCALES_KEY]).items()}
     try:
         return {k: float(arrays[f"actor.features.{k}"]) for k in ("x_scale", "p_scale",
                                                                    "u_scale")}
@@ -92,12 +98,15 @@ def stored_scales(arrays: dict) -> dict:
                             f"export") from None
 
 
-def load_parameters(actor: Actor, arrays: dict, rtol: float = 1e-5) -> list[str]:
+def load_parameters(actor: Actor, arrays: dict, rtol: float = 1e-5, dead=()) -> list[str]:
     """Load the ``actor.…`` initializers into ``actor``; returns the buffers kept as rebuilt.
 
     Every parameter must be in the model with its shape; every ``actor.…`` initializer
     must name a parameter or buffer; a buffer the model also holds must agree with the
-    rebuilt one (it comes from the scenario) before the model's value is taken.
+    rebuilt one (it comes from the scenario) before the model's value is taken. A branch
+    named in ``dead`` (metadata ``dead_branches``: its output layer is zero, so the file
+    holds only that layer's bias) gets a zero output layer; its hidden layers, which then
+    have no effect, keep the rebuilt values.
     """
     sd = actor.state_dict()
     found = {k[len("actor."):]: v for k, v in arrays.items() if k.startswith("actor.")}
@@ -106,6 +115,14 @@ def load_parameters(actor: Actor, arrays: dict, rtol: float = 1e-5) -> list[str]
         raise ReexportError(f"the model has {len(unknown)} initializers the rebuilt actor "
                             f"lacks ({', '.join(unknown[:4])}); another architecture?")
     params = {n for n, _ in actor.named_parameters()}
+    for branch in dead:
+        seq = getattr(actor, branch, None)
+        if seq is None:
+            raise ReexportError(f"dead branch '{branch}' is not in the rebuilt actor")
+        out = f"{branch}.{[i for i, m in enumerate(seq) if isinstance(m, nn.Linear)][-1]}"
+        found[f"{out}.weight"] = np.zeros(tuple(sd[f"{out}.weight"].shape), np.float32)
+        found.update({k: sd[k].numpy() for k in params
+                      if k.startswith(branch + ".") and k not in found})
     missing = sorted(params - set(found))
     if missing:
         raise ReexportError(f"{len(missing)} parameters of the rebuilt actor are not in "
@@ -131,10 +148,14 @@ def load_parameters(actor: Actor, arrays: dict, rtol: float = 1e-5) -> list[str]
 def with_mask_output(model: onnx.ModelProto) -> onnx.ModelProto:
     """A copy of a ``turns`` graph that also outputs its actuator mask (B, N).
 
-    The mask is (AoI > 0.5) · (max κ̂ > 0.5), exported as Mul(Cast(Greater), Cast(Greater)):
-    the one Mul both of whose inputs are Casts of Greater nodes.
+    The mask is (AoI > 0.5) · (max κ̂ > 0.5): the tensor ``turn_mask`` of a graph written
+    by :mod:`training.export`; in a traced graph of an earlier export,
+    Mul(Cast(Greater), Cast(Greater)), the one Mul both of whose inputs are Casts of
+    Greater nodes.
     """
     by_out = {o: n for n in model.graph.node for o in n.output}
+    if MASK in by_out:
+        return with_outputs(model, [MASK])
 
     def cast_of_greater(name):
         n = by_out.get(name)
@@ -183,10 +204,13 @@ class _Recorder:
         self.policy.observe(D, delivered)
 
 
-def verification_states(path, sc, episodes: int, seed: int = 0, n_random: int = 1024) -> dict:
+def verification_states(path, sc, episodes: int, seed: int = 0, n_random: int = 1024,
+                        n_edge: int = 256) -> dict:
     """float32 feeds: the states of ``episodes`` EVAL-purpose rollouts of the old model,
-    and random ones (AoI 0–12, CSI from the scenario's gain levels, x̂ from the rollouts
-    scaled by 10^U(−2, 2))."""
+    random ones (AoI 0–12, CSI from the scenario's gain levels, x̂ from the rollouts
+    scaled by 10^U(−2, 2)), and edge cases the service accepts: rollout states with
+    gains log-uniform in 10⁻¹⁴…10², some of them 0, 10⁻⁴⁰ (subnormal) or 10³⁰, P = 0
+    and x̂ = 0 in part of them."""
     rec = _Recorder(OnnxPolicy(path, sc))
     run_policy(BatchedEnv(sc, episodes), rec, seed, np.arange(episodes), EVAL)
     cat = {k: np.concatenate([getattr(o, k) for o in rec.seen]) for k in (*INPUTS, "aoi")}
@@ -198,7 +222,14 @@ def verification_states(path, sc, episodes: int, seed: int = 0, n_random: int = 
         P=cat["P"][pick], u_prev=cat["u_prev"][pick],
         csi=np.asarray(sc.gains)[rng.integers(0, sc.H, size=(n_random, sc.D, sc.L))],
         aoi=rng.integers(0, 12, size=(n_random, sc.D)))
-    return {k: np.concatenate([cat[k], getattr(rand, k)]).astype(np.float32)
+    pick = rng.integers(0, len(cat["x_hat"]), n_edge)
+    edge = {k: cat[k][pick].astype(np.float64) for k in (*INPUTS, "aoi")}
+    g = 10.0 ** rng.uniform(-14, 2, edge["csi"].shape)
+    special = rng.choice([0.0, 1e-40, 1e30], size=g.shape)
+    edge["csi"] = np.where(rng.random(g.shape) < 0.1, special, g)
+    edge["P"][: n_edge // 4] = 0.0
+    edge["x_hat"][: n_edge // 8] = 0.0
+    return {k: np.concatenate([cat[k], getattr(rand, k), edge[k]]).astype(np.float32)
             for k in (*INPUTS, "aoi")}
 
 
@@ -249,10 +280,11 @@ def rebuild(model: onnx.ModelProto, name: str = "model"):
     if control != meta.get("control_output", control):
         raise ReexportError(f"the config gives control output '{control}', the model says "
                             f"'{meta['control_output']}'")
-    scales = stored_scales(arrays)
+    scales = stored_scales(arrays, meta)
     gains = base_gains(sc, algo, load_loss_rates(sc))
     actor = build_actor(cfg, sc, algo, gains, teacher, scales)
-    rebuilt = load_parameters(actor, arrays)
+    dead = [b for b in meta.get(DEAD_KEY, "").split(",") if b]
+    rebuilt = load_parameters(actor, arrays, dead=dead)
     return actor.eval(), sc, meta, rebuilt
 
 
@@ -272,8 +304,9 @@ def reexport(path, out, episodes: int = 16, rtol: float = 1e-4) -> dict:
         if turns:
             torch_out[MASK] = actor.turn_mask(t["csi"], t["aoi"]).numpy()
     checks = {"torch": compare(old, torch_out, rtol, "the rebuilt actor")}
-    solver = (f"newton_schulz:{actor.solve_iters}" if actor.control_output in ("subset", "turns")
-              else "none")
+    solver = {"subset": f"newton_schulz:{actor.solve_iters}",
+              "turns": f"newton_schulz:{actor.solve_iters}:jacobi"}.get(actor.control_output,
+                                                                       "none")
     extra = {"reexported_from_sha256": sha256(path), "reexport_git_commit": git_commit(),
              "solver": solver}
     tmp = out.with_name(out.name + ".part")
@@ -291,44 +324,106 @@ def reexport(path, out, episodes: int = 16, rtol: float = 1e-4) -> dict:
 
 # ---------------------------------------------------------------------- measurement
 def node_counts(path) -> dict:
+    """Nodes in the file, and nodes onnxruntime runs per call after its graph optimisation
+    (the default level, the service's: constant subgraphs folded, Gemm and activation
+    fused)."""
+    import onnxruntime as ort
+
     nodes = onnx.load(str(path)).graph.node
-    return {"nodes": len(nodes), "non_constant": sum(n.op_type != "Constant" for n in nodes)}
+    with tempfile.TemporaryDirectory() as tmp:
+        opts = ort.SessionOptions()
+        opts.optimized_model_filepath = str(Path(tmp) / "run.onnx")
+        opts.log_severity_level = 3
+        ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        run = len(onnx.load(opts.optimized_model_filepath).graph.node)
+    return {"file": len(nodes), "file_non_constant": sum(n.op_type != "Constant" for n in nodes),
+            "run": run}
 
 
-def latency(paths, feeds_b1: list, runs: int = 3000, warmup: int = 200) -> dict:
-    """Batch-1 onnxruntime latency of each model (one intra-op thread, ORT_SEQUENTIAL), in
-    one process, the models interleaved call by call; median and p99 in µs."""
-    sess = [_session(p) for p in paths]
-    inputs = [{i.name for i in s.get_inputs()} for s in sess]
-    times = [np.empty(runs) for _ in sess]
-    for i in range(warmup + runs):
-        f = feeds_b1[i % len(feeds_b1)]
-        for j, s in enumerate(sess):
-            fj = {k: v for k, v in f.items() if k in inputs[j]}
-            t0 = time.perf_counter()
-            s.run(None, fj)
-            if i >= warmup:
-                times[j][i - warmup] = time.perf_counter() - t0
-    return {str(p): {"median_us": float(np.median(t) * 1e6),
-                     "p99_us": float(np.quantile(t, 0.99) * 1e6)}
-            for p, t in zip(paths, times, strict=True)}
+class _Schedules:
+    """Acts as the wrapped policy and keeps every schedule D it decides."""
+
+    def __init__(self, policy):
+        self.policy, self.D = policy, []
+        self.no_contention = policy.no_contention
+
+    def reset(self, rngs):
+        self.policy.reset(rngs)
+
+    def act(self, obs):
+        D, u = self.policy.act(obs)
+        self.D.append(np.asarray(D, dtype=bool))
+        return D, u
+
+    def observe(self, D, delivered):
+        self.policy.observe(D, delivered)
 
 
-def measure(old, new, episodes: int = 100, seed: int = 0, runs: int = 3000) -> dict:
-    """Node counts, latencies and the SPEC §2 J (EVAL, seed 0) of both, with the paired
-    difference new − old over the same episodes."""
+class Float64Policy:
+    """The rebuilt torch actor in float64 on the graph's float32 inputs, with the mapping
+    of :class:`sim.onnx_policy.OnnxPolicy`: what the graph computes without its float32
+    rounding (the reference for how much of a schedule that rounding decides)."""
+
+    no_contention = False
+
+    def __init__(self, actor, sc):
+        self.actor, self.sc = actor.double().eval(), sc
+
+    def reset(self, rngs):
+        pass
+
+    def act(self, obs):
+        feeds = {k: torch.from_numpy(np.asarray(getattr(obs, k), np.float32).astype(np.float64))
+                 for k in (*INPUTS, *(("aoi",) if self.actor.use_aoi else ()))}
+        with torch.no_grad():
+            a_com, a_ctrl = self.actor(**feeds)
+        D = assign(self.sc, "gca", a_com.numpy(), obs.csi, "success")
+        scheduled = D[:, self.sc.M:].any(axis=2)
+        return D, np.where(scheduled, a_ctrl.numpy(), 0.0)
+
+    def observe(self, D, delivered):
+        pass
+
+
+def measure(old, new, episodes: int = 100, seed: int = 0, reference: bool = True) -> dict:
+    """Node counts and the SPEC §2 J (EVAL, seed 0) of both, the paired difference new − old
+    over the same episodes, and how many plant-slots and episodes had the same schedule
+    (an episode whose schedules all agree has the same channel and noise draws).
+
+    With ``reference`` the same for the rebuilt actor in float64 (:class:`Float64Policy`),
+    against each file, and on the old model's own rollout states the share of states
+    whose matching each graph and the float64 actor agree on."""
     meta = dict(_session(old).get_modelmeta().custom_metadata_map)
     sc = load(scenario_path(json.loads(meta["config"])["scenario"]))
-    feeds = verification_states(old, sc, 2, n_random=0)
-    b1 = [{k: v[i:i + 1] for k, v in feeds.items()} for i in range(0, len(feeds["x_hat"]), 7)]
-    res = {"nodes": {"old": node_counts(old), "new": node_counts(new)},
-           "latency": latency([old, new], b1, runs)}
-    ev = {k: evaluate_policy(sc, OnnxPolicy(p, sc), episodes, seed)
-          for k, p in (("old", old), ("new", new))}
-    res["J"] = {k: {"J": v["J"], "J_se": v["J_se"]} for k, v in ev.items()}
-    res["J"]["paired_new_minus_old"] = paired(ev["new"], ev["old"])
+    res = {"nodes": {"old": node_counts(old), "new": node_counts(new)}}
+    policies = {"old": OnnxPolicy(old, sc), "new": OnnxPolicy(new, sc)}
+    if reference:
+        policies["float64"] = Float64Policy(rebuild(onnx.load(str(old)))[0], sc)
+    ev, sched = {}, {}
+    for k, pol in policies.items():
+        rec = _Schedules(pol)
+        ev[k] = evaluate_policy(sc, rec, episodes, seed)
+        sched[k] = np.stack(rec.D, axis=1)  # (episodes, slots, M+N, L)
+    res["J"] = {k: {"J": v["J"], "J_se": v["J_se"], "parts": v["parts"]}
+                for k, v in ev.items()}
     res["J"]["episodes_identical"] = int(np.sum(np.asarray(ev["new"]["episode_J"])
                                                 == np.asarray(ev["old"]["episode_J"])))
+    res["schedules"] = {}
+    for a, b in [("new", "old"), ("old", "float64"), ("new", "float64")][:3 if reference
+                                                                         else 1]:
+        same = (sched[a] == sched[b]).all(axis=(2, 3))
+        res["J"][f"paired_{a}_minus_{b}"] = paired(ev[a], ev[b])
+        res["schedules"][f"{a}_{b}"] = {
+            "plant_slots": int(same.size), "plant_slots_same": int(same.sum()),
+            "episodes_same": int(same.all(axis=1).sum()), "episodes": episodes}
+    if reference:  # the same states for all three: the old model's rollouts
+        feeds = verification_states(old, sc, 4, n_random=0, n_edge=0)
+        obs = Observation(t=np.zeros(len(feeds["x_hat"]), np.int64),
+                          **{k: feeds[k].astype(np.float64) for k in (*INPUTS, "aoi")})
+        D = {k: pol.act(obs)[0] for k, pol in policies.items()}
+        res["same_states"] = {"states": len(feeds["x_hat"]), **{
+            f"{a}_{b}": float((D[a] == D[b]).all(axis=(1, 2)).mean())
+            for a, b in (("new", "old"), ("old", "float64"), ("new", "float64"))}}
     return res
 
 
@@ -341,8 +436,11 @@ def main(argv=None) -> int:
                    help="EVAL-purpose rollouts of the old model whose states are compared")
     p.add_argument("--rtol", type=float, default=1e-4)
     p.add_argument("--measure", action="store_true",
-                   help="then print node counts, latencies and J of both (SPEC §2)")
-    p.add_argument("--runs", type=int, default=3000, help="latency calls per model")
+                   help="then print node counts, J of both (SPEC §2) and of the float64 "
+                        "actor, and whether their schedules agree; latency: "
+                        "benchmarks/actor_cost.py")
+    p.add_argument("--measure-episodes", type=int, default=100,
+                   help="EVAL episodes (seed 0, ids from 0) of --measure")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     try:
@@ -351,7 +449,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     if a.measure:
-        report["measure"] = measure(a.model, a.out, runs=a.runs)
+        report["measure"] = measure(a.model, a.out, episodes=a.measure_episodes)
     print(json.dumps(report, indent=1, default=lambda v: None if isinstance(v, float)
                      and not math.isfinite(v) else str(v)))
     return 0
