@@ -1,4 +1,4 @@
-"""``python -m service``: serve HTTP (uvicorn) and, when enabled, zenoh.
+"""``python -m service``: serve HTTP (uvicorn or granian) and, when enabled, zenoh.
 
 Flags override the ``WNCS_*`` environment variables (see :mod:`service.config`).
 """
@@ -56,11 +56,12 @@ def parse_args(argv=None) -> dict:
     z.add_argument("--zenoh-insecure", action="store_true", default=None,
                    help="start even though zenoh takes unauthenticated peers while the "
                    "HTTP token is set (a warning is logged)")
+    p.add_argument("--server", choices=["uvicorn", "granian"], help="HTTP server")
     p.add_argument("--log-level")
     a = p.parse_args(argv)
     top = {k: v for k, v in {
         "host": a.host, "port": a.port, "scenario": a.scenario, "policy": a.policy,
-        "seed": a.seed, "log_level": a.log_level,
+        "seed": a.seed, "log_level": a.log_level, "server": a.server,
     }.items() if v is not None}
     groups = {
         "model": {"path": a.model},
@@ -97,9 +98,53 @@ def settings_from(argv=None) -> Settings:
     return Settings.model_validate(data)
 
 
-def main(argv=None) -> int:
+def serve(app, settings: Settings) -> None:
+    """Serve the ASGI ``app`` on ``settings.server`` in this process until SIGTERM or SIGINT
+    (lifespan on, no access log, one event loop; ``benchmarks/`` runs its reference app
+    through here so that both see the same server settings)."""
+    if settings.server == "granian":
+        _serve_granian(app, settings)
+        return
     import uvicorn
 
+    # no X-Forwarded-* handling: nothing here reads the client's address, and the
+    # middleware would cost every step request its pass over the headers
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
+                access_log=False, lifespan="on", proxy_headers=False)
+
+
+def _serve_granian(app, settings: Settings) -> None:
+    # granian's embedded server: the app runs on this process's own event loop, as under
+    # uvicorn (its default server forks worker processes, which a SIGKILL of the parent
+    # would leave serving)
+    import asyncio
+    import signal
+
+    from granian.constants import HTTPModes, Interfaces
+    from granian.log import LogLevels
+    from granian.server.embed import Server
+
+    level = settings.log_level.lower()
+    server = Server(app, address=settings.host, port=settings.port, interface=Interfaces.ASGI,
+                    http=HTTPModes.http1, websockets=False, runtime_threads=1,
+                    log_level=LogLevels(level if level in LogLevels.__members__ else "info"),
+                    log_access=False)
+
+    async def run():
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, server.stop)
+        await server.serve()
+
+    try:
+        import uvloop
+    except ImportError:
+        asyncio.run(run())
+    else:
+        uvloop.run(run())
+
+
+def main(argv=None) -> int:
     from .app import create_app
 
     settings = settings_from(argv)
@@ -116,10 +161,7 @@ def main(argv=None) -> int:
             return 2
     app = create_app()
     app.dependency_overrides[get_settings] = lambda: settings
-    # no X-Forwarded-* handling: nothing here reads the client's address, and the
-    # middleware would cost every step request its pass over the headers
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                access_log=False, lifespan="on", proxy_headers=False)
+    serve(app, settings)
     return 0
 
 

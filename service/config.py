@@ -125,6 +125,11 @@ class Settings(BaseSettings):
     policy: str = Field("gca", description="Policy of the default plant.")
     seed: int = Field(0, description="Policy seed of the default plant.")
     log_level: str = "info"
+    server: Literal["uvicorn", "granian"] = Field(
+        "uvicorn", description="HTTP server of the app, in this one process: uvicorn (httptools, "
+        "uvloop) or granian (its embedded server on a uvloop event loop). "
+        "docs/results/server-stack.md compares the two."
+    )
     model: ModelSettings = Field(default_factory=ModelSettings)
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
     slot: SlotSettings = Field(default_factory=SlotSettings)
