@@ -1,311 +1,215 @@
-"""Step latency of the edge controller; writes docs/results/step-latency.md.
+"""The slot path's cost against the unit, one run; writes docs/results/step-latency.md and .json.
 
-(a) the in-process step (controller.step: estimator + policy + matching and the
-    bookkeeping around them) at L5-N5-M5 and L20-N20-M20, beside the floors of its
-    parts (wncs.estimator.LoopFilter.step, the onnxruntime actor, wncs.matching.assign) measured
-    in the same run;
-(b) POST /step over loopback, one keep-alive connection, sequential;
-(c) steps/s with 16 concurrent keep-alive connections (one plant each) from a lean
-    asyncio client whose CPU time is reported beside;
-(d) the zenoh queryable ``wncs/{plant}/step`` round trip.
-
-The actor is the shipped one (``models/gca-<scenario>.onnx``), or with
-``--actor synthetic`` a GCA-shaped network with random weights (two branches, hidden
-300, 200, 100 with LayerNorm, the cascade; no AoI or κ̂ inputs), written with the
-``onnx`` helper API.
-
-    python benchmarks/step_latency.py [--quick] [--actor shipped|synthetic]
+    python -m benchmarks.step_latency [--quick] [--server uvicorn|granian]
         [--out docs/results/step-latency.md]
+
+The unit: one onnxruntime run (B = 1, one intra-op thread) of a fixed 95→300→200→100→55
+MLP (``benchmarks.actor_cost.unit_mlp``), timed in this process in blocks between the
+other measurements; every figure is shown beside it as × unit.
+
+(a) In process: ``InprocService.step`` (the request dict in, the reply dict out) of one
+    plant driven by the simulator's radio (``sim.env.PlantRadio``: the plant, its channels
+    and packets; not timed), with the shipped actors: gca at L5-N5-M5 and L20-N20-M20,
+    sa_aoi+sa_lqr and round_robin+lqr at L5-N5-M5; p50, p99 and the first step. Then the
+    same gca step and the unit paced at the 10 ms slot (a step, idle, a unit call half a
+    slot later, idle): what the idle time between slots does to each.
+(b) Service CPU per plant-slot at L5-N5-M5, gca: a service process (``python -m service
+    --zenoh``; ``sim.service_proc``) stepped in lock-step rounds of 16 plants a form (every
+    plant's slot sent, every reply awaited) over HTTP (16 keep-alive connections), zenoh
+    aggregated frames (``--frames aggregated``, JSON and binary) and zenoh per-device
+    messages, the forms taking turns window by window. The service's CPU is the sum of its
+    threads' run time (/proc/PID/task/*/schedstat) over a window's plant-slots; p50 and
+    p99 over the windows. Then 16 free-running HTTP connections (each sends its next slot
+    when its reply is in), the service's CPU over the steps it answered.
+(c) What one plant sees paced at its slot (one request, then idle until the next 10 ms
+    slot, as a device network sends): the POST /step round trip against the floor, a
+    plain ASGI app (``benchmarks.floor_app``) on the same server stack (same server,
+    settings and event loop), driven by the same client in the same run, half a slot apart;
+    then both back to back. The client: one blocking keep-alive socket, TCP_NODELAY.
+
+The capacity goals (plants at 10 ms) are ``python -m sim load``'s.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import os
 import platform
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.actor_cost import session as ort_session
+from benchmarks.actor_cost import unit_mlp
+from benchmarks.floor_app import FloorProcess
+from service.inproc import InprocService
+from sim.env import EVAL, PlantRadio
+from sim.harness import parse_reply, play_slot
+from sim.paths import scenario_path
+from sim.service_proc import ServiceProcess, free_port
+from sim.transports import ZenohAuth, ZenohTransport, add_zenoh_options
+from wncs.scenario import load
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+SLOT_S = 0.010
+ns = time.perf_counter_ns
 
-from service.controller import Plants, step_batch  # noqa: E402
-from service.metrics import Metrics  # noqa: E402
-from service.runtime import GCAPolicy, ModelStore  # noqa: E402
-from service.schemas import PlantConfig, StepRequest  # noqa: E402
-from sim.load import cpu_seconds  # noqa: E402
-from sim.transports import ZenohAuth, add_zenoh_options, zenoh_config  # noqa: E402
-from wncs import estimator  # noqa: E402
-from wncs.mappings import success_weights  # noqa: E402
-from wncs.matching import assign  # noqa: E402
-from wncs.policies import Observation  # noqa: E402
-from wncs.scenario import load  # noqa: E402
-
-HIDDEN = (300, 200, 100)
+# (what, scenario, policy, goal of p50 in units or None)
+INPROC = (("gca", "L5-N5-M5", "gca", 4.0),
+          ("gca", "L20-N20-M20", "gca", 12.0),
+          ("sa_aoi+sa_lqr", "L5-N5-M5", "sa_aoi+sa_lqr", 2.0),
+          ("round_robin+lqr", "L5-N5-M5", "round_robin+lqr", None))
+GOAL_ZENOH_US, GOAL_HTTP_US = 100.0, 150.0
+GOAL_PACED_P50, GOAL_PACED_P99 = 2.0, 4.0
 
 
-# --------------------------------------------------------------------------- the actor
+def stats(a) -> dict:
+    a = np.asarray(a, dtype=float)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "n": int(a.size)}
 
 
-def gca_shaped_actor(path: Path, sc, seed: int = 0) -> None:
-    """A random-weight actor with the GCA architecture and the SPEC §3 interface."""
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
-
-    rng = np.random.default_rng(seed)
-    K, N, Dn, L = sc.K, sc.N, sc.D, sc.L
-    S = K + K * K + N + Dn * L
-    inits, nodes = [], []
-
-    def const(name, arr):
-        inits.append(numpy_helper.from_array(np.asarray(arr, dtype=np.float32), name))
-        return name
-
-    def i64(name, arr):
-        inits.append(numpy_helper.from_array(np.asarray(arr, dtype=np.int64), name))
-        return name
-
-    def mlp(prefix, x, n_in, n_out, final):
-        for i, h in enumerate(HIDDEN):
-            w = const(f"{prefix}W{i}", rng.normal(0, 1 / np.sqrt(n_in), (n_in, h)))
-            b = const(f"{prefix}b{i}", np.zeros(h))
-            g = const(f"{prefix}g{i}", np.ones(h))
-            be = const(f"{prefix}be{i}", np.zeros(h))
-            nodes.append(helper.make_node("MatMul", [x, w], [f"{prefix}m{i}"]))
-            nodes.append(helper.make_node("Add", [f"{prefix}m{i}", b], [f"{prefix}a{i}"]))
-            nodes.append(helper.make_node("LayerNormalization", [f"{prefix}a{i}", g, be],
-                                          [f"{prefix}n{i}"], axis=-1))
-            nodes.append(helper.make_node("Relu", [f"{prefix}n{i}"], [f"{prefix}r{i}"]))
-            x, n_in = f"{prefix}r{i}", h
-        w = const(f"{prefix}Wo", rng.normal(0, 1 / np.sqrt(n_in), (n_in, n_out)))
-        nodes.append(helper.make_node("MatMul", [x, w], [f"{prefix}mo"]))
-        nodes.append(helper.make_node(final, [f"{prefix}mo"], [f"{prefix}out"]))
-        return f"{prefix}out"
-
-    nodes += [
-        helper.make_node("Reshape", ["P", i64("shpP", [-1, K * K])], ["Pf"]),
-        helper.make_node("Log", ["csi"], ["lncsi"]),
-        helper.make_node("Mul", ["lncsi", const("inv_ln10", 1 / np.log(10))], ["log10csi"]),
-        helper.make_node("Reshape", ["log10csi", i64("shpG", [-1, Dn * L])], ["Gf"]),
-        helper.make_node("Concat", ["x_hat", "Pf", "u_prev", "Gf"], ["s"], axis=1),
-    ]
-    com = mlp("s_", "s", S, Dn * L, "Sigmoid")
-    nodes.append(helper.make_node("Reshape", [com, i64("shpC", [-1, Dn, L])], ["a_com"]))
-    nodes.append(helper.make_node("Concat", ["s", com], ["sc"], axis=1))
-    ctrl = mlp("c_", "sc", S + Dn * L, N, "Identity")
-    nodes.append(helper.make_node("Identity", [ctrl], ["a_ctrl"]))
-    f = TensorProto.FLOAT
-    graph = helper.make_graph(
-        nodes, "gca_actor",
-        [helper.make_tensor_value_info("x_hat", f, ["B", K]),
-         helper.make_tensor_value_info("P", f, ["B", K, K]),
-         helper.make_tensor_value_info("u_prev", f, ["B", N]),
-         helper.make_tensor_value_info("csi", f, ["B", Dn, L])],
-        [helper.make_tensor_value_info("a_com", f, ["B", Dn, L]),
-         helper.make_tensor_value_info("a_ctrl", f, ["B", N])],
-        inits,
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 9
-    for k, v in {"knowledge": "success", "scenario_hash": sc.content_hash(),
-                 "scenario": sc.name, "K": str(K), "M": str(sc.M), "N": str(N), "L": str(L),
-                 "note": "benchmark: random weights"}.items():
-        p = model.metadata_props.add()
-        p.key, p.value = k, v
-    onnx.checker.check_model(model)
-    path.write_bytes(model.SerializeToString())
+def sleep_until(t: float) -> None:
+    left = t - time.perf_counter()
+    if left > 0:
+        time.sleep(left)
 
 
-# --------------------------------------------------------------------------- helpers
+# --------------------------------------------------------------------------- the unit
+class Unit:
+    """The unit MLP, timed in blocks; its p50 is over every block of the run."""
+
+    def __init__(self):
+        self.sess = ort_session(unit_mlp())
+        rng = np.random.default_rng(0)
+        self.feeds = [{"x": rng.standard_normal((1, 95)).astype(np.float32)}
+                      for _ in range(16)]
+        self.blocks: list[tuple[str, np.ndarray]] = []
+
+    def once(self, i: int = 0) -> float:
+        """One run, µs."""
+        f = self.feeds[i % len(self.feeds)]
+        t0 = ns()
+        self.sess.run(None, f)
+        return (ns() - t0) / 1e3
+
+    def block(self, label: str, runs: int) -> float:
+        for i in range(50):
+            self.once(i)
+        t = np.array([self.once(i) for i in range(runs)])
+        self.blocks.append((label, t))
+        return float(np.median(t))
+
+    def summary(self) -> dict:
+        allt = np.concatenate([t for _, t in self.blocks])
+        meds = [float(np.median(t)) for _, t in self.blocks]
+        return {**stats(allt), "block_p50_min": min(meds), "block_p50_max": max(meds),
+                "blocks": {k: float(np.median(t)) for k, t in self.blocks}}
 
 
-def pct(a, q):
-    return float(np.percentile(np.asarray(a), q))
+# --------------------------------------------------------------------------- plants
+class Radios:
+    """``n`` simulated plants with their channels, stepped by whatever answers their bodies."""
 
+    def __init__(self, sc, n: int, seed: int = 0):
+        self.sc = sc
+        self.radio = PlantRadio(sc, n)
+        self.radio.reset(seed, np.arange(n), EVAL)
+        self.meas = [[] for _ in range(n)]
+        self.acks = [[] for _ in range(n)]
+        self.s = 0
 
-def csi_draw(rng, sc):
-    return 10.0 ** rng.integers(-9, -1, size=(sc.D, sc.L))
+    def bodies(self) -> list[dict]:
+        return [{"slot": self.s, "csi": G.tolist(), "measurements": m, "acks": a}
+                for G, m, a in zip(self.radio.csi, self.meas, self.acks, strict=True)]
 
-
-def outcome(reply: dict, rng, y=None) -> tuple[list, list]:
-    """Packets of the replied slot that arrive (80 %); values N(0, 1) around ``y``, when
-    given (y = C x̂: keeps a plant's estimate bounded however long it runs)."""
-    y = np.zeros(len(reply["sensor_channels"])) if y is None else y
-    meas = [{"sensor": m, "value": float(y[m] + rng.normal())}
-            for m, c in enumerate(reply["sensor_channels"]) if c is not None and rng.random() < .8]
-    acks = [n for n, c in enumerate(reply["actuator_channels"])
-            if c is not None and rng.random() < .8]
-    return meas, acks
+    def close(self, replies: list[dict]) -> None:
+        sc = self.sc
+        D = np.zeros((len(replies), sc.D, sc.L), dtype=bool)
+        u = np.zeros((len(replies), sc.N))
+        for i, rep in enumerate(replies):
+            D[i], u[i], _ = parse_reply(rep, self.s, sc)
+        u_rx, self.meas, self.acks = play_slot(self.radio, D, u)
+        self.radio.advance(u_rx)
+        self.s += 1
 
 
 # --------------------------------------------------------------------------- (a) in-process
+def in_process(name: str, policy: str, n: int, warm: int = 100) -> dict:
+    sc = load(scenario_path(name))
+    svc = InprocService()
+    summary = svc.create("p", {"scenario": name, "policy": policy, "seed": 0})
+    if not svc.wait_ready("p", 120):
+        raise RuntimeError(f"{policy} at {name} was not ready")
+    radios = Radios(sc, 1)
+    gc.collect()
+    gc.freeze()  # as the service does after start-up (service/app.py)
+    lat, fallback, stages = [], 0, []
+    for i in range(warm + n):
+        body = radios.bodies()[0]
+        t0 = ns()
+        rep = svc.step("p", body)
+        lat.append((ns() - t0) / 1e3)
+        fallback += bool(rep["fallback"])
+        if i >= warm:
+            stages.append(rep["timing_us"])
+        radios.close([rep])
+    gc.unfreeze()
+    if fallback:
+        raise RuntimeError(f"{policy} at {name}: {fallback} steps answered by the fallback")
+    return {"what": f"{policy}", "scenario": name, "answering": summary["answering"],
+            "first_us": lat[0], **stats(lat[warm:]), "stages_us": stage_p50(stages),
+            "svc": svc, "radios": radios}
 
 
-def gca_plants(name: str, model_dir: Path, n: int) -> list:
-    """``n`` gca plants of scenario ``name`` in a registry of their own (one shared actor)."""
-    plants = Plants(scenarios_dir=ROOT / "scenarios", models_dir=model_dir,
-                    model_default="gca-{scenario}.onnx", loss_rates_file="none.json",
-                    models=ModelStore(1), metrics=Metrics())
-    ctls = [plants.put(f"b{i}", PlantConfig(scenario=name, policy="gca")) for i in range(n)]
-    if not all(isinstance(c.policy, GCAPolicy) for c in ctls):
-        raise RuntimeError(f"the actor for {name} did not load from {model_dir}")
-    return ctls
+def stage_p50(timings: list[dict]) -> dict:
+    """Median of each stage of the replies' ``timing_us``."""
+    return {k: float(np.median([t[k] for t in timings])) for k in timings[0]} if timings else {}
 
 
-def in_process(name: str, n: int, model_dir: Path, synthetic: bool = True) -> dict:
-    sc = load(ROOT / "scenarios" / f"{name}.json")
-    if synthetic:
-        gca_shaped_actor(model_dir / f"gca-{name}.onnx", sc)
-    ctl = gca_plants(name, model_dir, 1)[0]
-    actor = ctl.policy.actor
-    filt = estimator.LoopFilter(sc.A, sc.B, sc.C, sc.V, sc.W)
-    rng = np.random.default_rng(0)
-    step_us, parse_us, est_us, act_us, match_us = [], [], [], [], []
-    inside = []  # the step's own stage timings (reply timing_us)
-    rep = None
-    for s in range(n + 200):
-        if s % 100 == 0 and rep is not None:  # episodes of 100 slots, as in training: the
-            ctl.reset()  # measurements are not a plant's, so an estimate may drift away
-            rep = None
-        meas, acks = outcome(rep, rng, sc.C @ ctl.x_hat[0]) if rep else ([], [])
-        raw = json.dumps({"slot": s, "csi": csi_draw(rng, sc).tolist(),
-                          "measurements": meas, "acks": acks}).encode()
-        t0 = time.perf_counter_ns()
-        req = StepRequest.model_validate_json(raw)
-        t1 = time.perf_counter_ns()
-        body, _ = ctl.step(req, raw, t1)
-        t2 = time.perf_counter_ns()
-        rep = json.loads(body)
-        # the parts alone, on the same inputs, in the same run
-        received = np.zeros((1, sc.M), dtype=bool)
-        received[0, [m["sensor"] for m in meas]] = True
-        y = np.zeros((1, sc.M))
-        x, P, u, R = ctl.x_hat.copy(), ctl.P.copy(), ctl.u_prev.copy(), ctl.R.copy()
-        t3 = time.perf_counter_ns()
-        filt.cov(filt.step(x[0], R, y[0], received[0], u[0])[1])  # the step forms P too
-        t4 = time.perf_counter_ns()
-        obs = Observation(t=np.array([0]), x_hat=x, P=P, u_prev=u,
-                          csi=np.asarray(req.csi)[None], aoi=ctl.aoi)
-        a_com, _ = actor.run(obs)
-        t5 = time.perf_counter_ns()
-        assign(a_com[0] * success_weights(sc, obs.csi[0]))
-        t6 = time.perf_counter_ns()
-        if s >= 200:
-            tu = rep["timing_us"]
-            inside.append((tu["estimator"], tu["policy"], tu["matching"]))
-            parse_us.append((t1 - t0) / 1e3)
-            step_us.append((t2 - t1) / 1e3)
-            est_us.append((t4 - t3) / 1e3)
-            act_us.append((t5 - t4) / 1e3)
-            match_us.append((t6 - t5) / 1e3)
-    floor = pct(est_us, 50) + pct(act_us, 50) + pct(match_us, 50)
-    return {
-        "scenario": name, "n": n,
-        "step_p50": pct(step_us, 50), "step_p99": pct(step_us, 99),
-        "parse_p50": pct(parse_us, 50), "parse_p99": pct(parse_us, 99),
-        "est_p50": pct(est_us, 50), "act_p50": pct(act_us, 50), "match_p50": pct(match_us, 50),
-        "floor": floor, "ratio": pct(step_us, 50) / floor,
-        "inside_est_p50": pct([x[0] for x in inside], 50),
-        "inside_pol_p50": pct([x[1] for x in inside], 50),
-        "inside_match_p50": pct([x[2] for x in inside], 50),
-    }
+def in_process_paced(unit: Unit, r: dict, slots: int) -> dict:
+    """The plant of ``r`` stepped once a slot, the unit run half a slot later."""
+    svc, radios = r["svc"], r["radios"]
+    step_us, unit_us, stages = [], [], []
+    gc.collect()
+    gc.freeze()
+    t = time.perf_counter() + SLOT_S
+    for i in range(slots):
+        body = radios.bodies()[0]
+        sleep_until(t)
+        t0 = ns()
+        rep = svc.step("p", body)
+        step_us.append((ns() - t0) / 1e3)
+        stages.append(rep["timing_us"])
+        radios.close([rep])
+        sleep_until(t + SLOT_S / 2)
+        unit_us.append(unit.once(i))
+        t += SLOT_S
+    gc.unfreeze()
+    return {"step": stats(step_us), "unit": stats(unit_us), "stages_us": stage_p50(stages)}
 
 
-def in_process_batch(name: str, rounds: int, model_dir: Path, synthetic: bool,
-                     plants_n: int = 16) -> dict:
-    """µs per plant-step of ``plants_n`` plants stepped together (controller.step_batch)
-    and, in the same run and on the same requests, one by one (controller.step)."""
-    sc = load(ROOT / "scenarios" / f"{name}.json")
-    if synthetic:
-        gca_shaped_actor(model_dir / f"gca-{name}.onnx", sc)
-    regs = []
-    for _ in range(2):
-        regs.append(gca_plants(name, model_dir, plants_n))
-    rng = np.random.default_rng(4)
-    reps = [[None] * plants_n for _ in range(2)]
-    batch_us, alone_us = [], []
-    for s in range(rounds + 20):
-        if s % 100 == 0:
-            for ctls in regs:
-                for c in ctls:
-                    c.reset()
-            reps = [[None] * plants_n for _ in range(2)]
-        csi = [csi_draw(rng, sc).tolist() for _ in range(plants_n)]
-        for k, ctls in enumerate(regs):
-            items = []
-            for i, c in enumerate(ctls):
-                rep = reps[k][i]
-                meas, acks = outcome(rep, np.random.default_rng(s * 1000 + i),
-                                     sc.C @ c.x_hat[0]) if rep else ([], [])
-                raw = json.dumps({"slot": s % 100, "csi": csi[i], "measurements": meas,
-                                  "acks": acks}).encode()
-                items.append((c, StepRequest.model_validate_json(raw), raw, None))
-            t0 = time.perf_counter_ns()
-            if k == 0:
-                out = step_batch(items)
-            else:
-                out = [c.step(req, raw) for c, req, raw, _ in items]
-            dt = (time.perf_counter_ns() - t0) / 1e3 / plants_n
-            reps[k] = [json.loads(o[0]) for o in out]
-            if s >= 20:
-                (batch_us if k == 0 else alone_us).append(dt)
-    return {"scenario": name, "plants": plants_n, "rounds": rounds,
-            "batch_p50": pct(batch_us, 50), "alone_p50": pct(alone_us, 50),
-            "ratio": pct(alone_us, 50) / pct(batch_us, 50)}
-
-
-# --------------------------------------------------------------------------- servers
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def start_service(model_dir: Path, port: int, zenoh_port: int | None = None,
-                  batch: bool = True, auth: ZenohAuth | None = None):
-    env = {k: v for k, v in os.environ.items() if not k.startswith("WNCS_")}
-    env["WNCS_MODEL__DIR"] = str(model_dir)
-    cmd = [sys.executable, "-m", "service", "--port", str(port), "--policy", "gca",
-           "--log-level", "warning", "--batch" if batch else "--no-batch"]
-    if zenoh_port is not None:
-        auth = auth or ZenohAuth()
-        cmd += ["--listen", f"{auth.scheme}/127.0.0.1:{zenoh_port}", *auth.service_args()]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env)
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5) as s:
-                s.sendall(b"GET /readyz HTTP/1.1\r\nHost: x\r\n\r\n")
-                if b" 200 " in s.recv(1024):
-                    return proc
-        except OSError:
-            pass
-        time.sleep(0.1)
-    proc.kill()
-    raise RuntimeError("service did not start")
-
-
+# --------------------------------------------------------------------------- the client
 class LeanHTTP:
     """One keep-alive HTTP/1.1 connection; just enough of the protocol for /step."""
 
-    def __init__(self, port):
+    def __init__(self, port: int):
         self.sock = socket.create_connection(("127.0.0.1", port))
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.f = self.sock.makefile("rb")
 
-    def request(self, method: bytes, path: bytes, body: bytes = b"") -> tuple[int, bytes]:
+    def send(self, method: bytes, path: bytes, body: bytes = b"") -> None:
         self.sock.sendall(b"%s %s HTTP/1.1\r\nHost: b\r\nContent-Type: application/json\r\n"
                           b"Content-Length: %d\r\n\r\n%s" % (method, path, len(body), body))
+
+    def read(self) -> tuple[int, bytes]:
         status = int(self.f.readline().split()[1])
         length = 0
         while True:
@@ -316,92 +220,48 @@ class LeanHTTP:
                 length = int(line[15:])
         return status, self.f.read(length)
 
+    def request(self, method: bytes, path: bytes, body: bytes = b"") -> tuple[int, bytes]:
+        self.send(method, path, body)
+        return self.read()
 
-def next_body(s: int, rep, rng, sc) -> bytes:
-    """The /step body of slot s, carrying what the previous reply scheduled."""
-    meas, acks = outcome(rep, rng) if rep else ([], [])
-    return json.dumps({"slot": s, "csi": csi_draw(rng, sc).tolist(),
-                       "measurements": meas, "acks": acks}).encode()
-
-
-def http_sequential(port: int, n: int, sc) -> dict:
-    c = LeanHTTP(port)
-    rng = np.random.default_rng(1)
-    lat = []
-    rep = None
-    for s in range(n + 200):
-        body = next_body(s, rep, rng, sc)
-        t0 = time.perf_counter_ns()
-        status, reply = c.request(b"POST", b"/step", body)
-        t1 = time.perf_counter_ns()
-        if status != 200:
-            raise RuntimeError(reply.decode())
-        rep = json.loads(reply)
-        if s >= 200:
-            lat.append((t1 - t0) / 1e3)
-    return {"n": n, "p50": pct(lat, 50), "p99": pct(lat, 99), "max": max(lat)}
-
-
-async def _client(port, plant, bodies, seconds, counts, i):
-    r, w = await asyncio.open_connection("127.0.0.1", port)
-    w.get_extra_info("socket").setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    head = b"POST /v1/plants/%s/step HTTP/1.1\r\nHost: b\r\nContent-Type: application/json\r\n" \
-        % plant.encode()
-    reset = b"POST /v1/plants/%s/reset HTTP/1.1\r\nHost: b\r\nContent-Length: 0\r\n\r\n" \
-        % plant.encode()
-
-    async def answer():
-        hdr = await r.readuntil(b"\r\n\r\n")
-        if not hdr.startswith(b"HTTP/1.1 200"):
-            raise RuntimeError(hdr.decode())
-        i0 = hdr.lower().index(b"content-length:") + 15
-        await r.readexactly(int(hdr[i0:hdr.index(b"\r\n", i0)]))
-
-    end = time.perf_counter() + seconds
-    s = 0
-    while time.perf_counter() < end:
-        if s and s % 200 == 0:
-            # no packets ever arrive here, so x̂ and P grow without bound: start over
-            # before the actor's float32 inputs overflow (the fallback would answer)
-            w.write(reset)
-            await answer()
-        body = b'{"slot":%d,"csi":%s}' % (s, bodies[s % len(bodies)])
-        w.write(b"%sContent-Length: %d\r\n\r\n%s" % (head, len(body), body))
-        await answer()
-        s += 1
-    counts[i] = s
-    w.close()
-
-
-def http_concurrent(port: int, sc, conns: int = 16, seconds: float = 5.0) -> dict:
-    c = LeanHTTP(port)
-    for i in range(conns):
-        st, msg = c.request(b"PUT", b"/v1/plants/c%d" % i, b'{"policy": "gca"}')
+    def ok(self, method: bytes, path: bytes, body: bytes = b"") -> bytes:
+        st, reply = self.request(method, path, body)
         if st != 200:
-            raise RuntimeError(msg.decode())
-    rng = np.random.default_rng(2)
-    bodies = [json.dumps(csi_draw(rng, sc).tolist()).encode() for _ in range(64)]
-    counts = [0] * conns
+            raise RuntimeError(f"{method.decode()} {path.decode()}: {st} {reply[:300]!r}")
+        return reply
 
-    async def main():
-        await asyncio.gather(*(_client(port, f"c{i}", bodies, seconds, counts, i)
-                               for i in range(conns)))
-
-    cpu0 = time.process_time()
-    t0 = time.perf_counter()
-    asyncio.run(main())
-    wall = time.perf_counter() - t0
-    cpu = time.process_time() - cpu0
-    total = sum(counts)
-    return {"conns": conns, "steps": total, "wall_s": wall, "steps_per_s": total / wall,
-            "client_cpu_share": cpu / wall, "client_us_per_step": cpu / total * 1e6}
+    def close(self) -> None:
+        self.f.close()
+        self.sock.close()
 
 
-def batch_counts(port: int) -> tuple[float, float]:
-    """(sum, count) of the service's step batch-size histogram."""
-    st, text = LeanHTTP(port).request(b"GET", b"/metrics")
+def put_plants(port: int, ids, scenario: str, policy: str = "gca") -> None:
+    c = LeanHTTP(port)
+    spec = json.dumps({"scenario": scenario, "policy": policy, "seed": 0}).encode()
+    for pid in ids:
+        c.ok(b"PUT", b"/v1/plants/" + pid.encode(), spec)
+    c.close()
+
+
+def process_ns(pid: int) -> int:
+    """Run time (ns) of a process's threads so far."""
+    total = 0
+    for t in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{t}/schedstat") as f:
+                total += int(f.read().split()[0])
+        except (OSError, ValueError, IndexError):  # a thread that just ended
+            continue
+    return total
+
+
+def batches(port: int) -> tuple[float, float]:
+    """(requests stepped, batches) of the service so far, from its /metrics."""
+    c = LeanHTTP(port)
+    text = c.ok(b"GET", b"/metrics").decode()
+    c.close()
     total = count = 0.0
-    for line in text.decode().splitlines():
+    for line in text.splitlines():
         if line.startswith("wncs_step_batch_size_sum"):
             total = float(line.split()[-1])
         elif line.startswith("wncs_step_batch_size_count"):
@@ -409,235 +269,473 @@ def batch_counts(port: int) -> tuple[float, float]:
     return total, count
 
 
-def concurrent_on(proc, port: int, sc, seconds: float) -> dict:
-    """(c) against a running service, with its CPU share and mean batch size."""
-    b0 = batch_counts(port)
-    cpu0, t0 = cpu_seconds(proc.pid), time.perf_counter()
-    res = http_concurrent(port, sc, seconds=seconds)
-    cpu = cpu_seconds(proc.pid) - cpu0
-    res["server_cpu_share"] = cpu / (time.perf_counter() - t0)
-    res["server_us_per_step"] = cpu / res["steps"] * 1e6
-    b1 = batch_counts(port)
-    res["mean_batch"] = (b1[0] - b0[0]) / (b1[1] - b0[1]) if b1[1] > b0[1] else 1.0
+# --------------------------------------------------------------------------- (b) CPU
+class HttpForm:
+    """Lock-step rounds over HTTP: one keep-alive connection a plant."""
+
+    def __init__(self, port: int, ids: list[str]):
+        self.conns = [LeanHTTP(port) for _ in ids]
+        self.paths = [b"/v1/plants/%s/step" % p.encode() for p in ids]
+
+    def round(self, bodies: list[dict]) -> list[dict]:
+        for c, path, b in zip(self.conns, self.paths, bodies, strict=True):
+            c.send(b"POST", path, json.dumps(b).encode())
+        out = []
+        for c in self.conns:
+            st, reply = c.read()
+            if st != 200:
+                raise RuntimeError(f"step: {st} {reply[:300]!r}")
+            out.append(json.loads(reply))
+        return out
+
+    def close(self) -> None:
+        for c in self.conns:
+            c.close()
+
+
+class ZenohForm:
+    def __init__(self, endpoint: str, url: str, ids: list[str], sc, frames: str, encoding: str,
+                 auth: ZenohAuth):
+        self.tr = ZenohTransport(endpoint, create_url=url, frames=frames, encoding=encoding,
+                                 auth=auth)
+        self.ids, self.sc, self.missed = ids, sc, 0
+        for pid in ids:
+            self.tr.create(pid, {"scenario": sc.name, "policy": "gca", "seed": 0}, sc.M, sc.N,
+                           settle_s=0.0)
+
+    def round(self, bodies: list[dict]) -> list[dict]:
+        for pid, b in zip(self.ids, bodies, strict=True):
+            self.tr.send(pid, b)
+        out = []
+        for pid, b in zip(self.ids, bodies, strict=True):
+            try:
+                out.append(self.tr.receive(pid, b["slot"], 2.0))
+            except Exception:  # a lost reply: nobody transmits in that slot
+                self.missed += 1
+                out.append({"slot": b["slot"], "sensor_channels": [None] * self.sc.M,
+                            "actuator_channels": [None] * self.sc.N, "commands": []})
+        return out
+
+    def close(self) -> None:
+        self.tr.close()
+
+
+FORMS = ("HTTP", "zenoh aggregated JSON", "zenoh aggregated binary", "zenoh per-device")
+
+
+def service_cpu(svc: ServiceProcess, endpoint: str, sc, plants: int, windows: int,
+                rounds: int, auth: ZenohAuth) -> dict:
+    forms = {}
+    for k, label in enumerate(FORMS):
+        ids = [f"f{k}x{i}" for i in range(plants)]
+        if label == "HTTP":
+            put_plants(svc.port, ids, sc.name)
+            form = HttpForm(svc.port, ids)
+        else:
+            frames = "per-device" if "per-device" in label else "aggregated"
+            form = ZenohForm(endpoint, svc.url, ids, sc, frames,
+                             "binary" if "binary" in label else "json", auth)
+        forms[label] = (form, Radios(sc, plants, seed=k))
+    time.sleep(0.5)  # the zenoh declarations reach the service
+    res = {label: {"cpu": [], "in_service": [], "batches": [0.0, 0.0]} for label in FORMS}
+    pid = svc.proc.pid
+
+    def window(label: str, record: bool) -> None:
+        form, radios = forms[label]
+        r = res[label]
+        b0 = batches(svc.port)
+        c0 = process_ns(pid)
+        for _ in range(rounds):
+            replies = form.round(radios.bodies())
+            if record:
+                r["in_service"] += [x["timing_us"]["total"] for x in replies if "timing_us" in x]
+            radios.close(replies)
+        c1 = process_ns(pid)
+        b1 = batches(svc.port)
+        if record:
+            r["cpu"].append((c1 - c0) / (rounds * plants) / 1e3)
+            r["batches"][0] += b1[0] - b0[0]
+            r["batches"][1] += b1[1] - b0[1]
+
+    for label in FORMS:  # warm-up: the plants' first slots
+        window(label, False)
+    for w in range(windows):
+        for label in FORMS[w % len(FORMS):] + FORMS[:w % len(FORMS)]:
+            window(label, True)
+    out = {}
+    for label in FORMS:
+        form, _ = forms[label]
+        r = res[label]
+        out[label] = {"cpu_us": stats(r["cpu"]), "in_service_us": stats(r["in_service"]),
+                      "mean_batch": r["batches"][0] / max(r["batches"][1], 1.0),
+                      "missed": getattr(form, "missed", 0)}
+        form.close()
+    return out
+
+
+class LeanBodies:
+    """A plant's /step bodies made with little client CPU: CSI from a pool drawn once, and
+    80 % of the packets the last reply scheduled, measurements N(0, 1) (a plant at rest)."""
+
+    def __init__(self, csis: list[bytes], seed: int):
+        self.csis, self.rng = csis, np.random.default_rng(seed)
+        self.s, self.meas, self.acks = 0, b"", b""
+
+    def next(self) -> bytes:
+        body = b'{"slot":%d,"csi":%s,"measurements":[%s],"acks":[%s]}' % (
+            self.s, self.csis[self.s % len(self.csis)], self.meas, self.acks)
+        self.s += 1
+        return body
+
+    def answered(self, reply: bytes) -> None:
+        rep, rng = json.loads(reply), self.rng
+        self.meas = ",".join(f'{{"sensor":{m},"value":{rng.normal():.6f}}}'
+                             for m, c in enumerate(rep["sensor_channels"])
+                             if c is not None and rng.random() < .8).encode()
+        self.acks = ",".join(str(n) for n, c in enumerate(rep["actuator_channels"])
+                             if c is not None and rng.random() < .8).encode()
+
+
+def csi_pool(sc, n: int = 64, seed: int = 2) -> list[bytes]:
+    rng = np.random.default_rng(seed)
+    return [json.dumps((10.0 ** rng.uniform(-9, -1, size=(sc.D, sc.L))).tolist()).encode()
+            for _ in range(n)]
+
+
+async def _free_client(port: int, plant: str, csis: list[bytes], seconds: float, counts,
+                       i: int) -> None:
+    r, w = await asyncio.open_connection("127.0.0.1", port)
+    w.get_extra_info("socket").setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    head = b"POST /v1/plants/%s/step HTTP/1.1\r\nHost: b\r\nContent-Type: application/json\r\n" \
+        % plant.encode()
+    bodies = LeanBodies(csis, i)
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        body = bodies.next()
+        w.write(b"%sContent-Length: %d\r\n\r\n%s" % (head, len(body), body))
+        hdr = await r.readuntil(b"\r\n\r\n")
+        if not hdr.startswith(b"HTTP/1.1 200"):
+            raise RuntimeError(hdr.decode())
+        i0 = hdr.lower().index(b"content-length:") + 15
+        bodies.answered(await r.readexactly(int(hdr[i0:hdr.index(b"\r\n", i0)])))
+    counts[i] = bodies.s
+    w.close()
+
+
+def http_free(svc: ServiceProcess, sc, conns: int, seconds: float, prefix: str = "free") -> dict:
+    """``conns`` connections, one plant each, each sending its next slot when its reply is
+    in, for ``seconds``; the service's CPU over the steps it answered."""
+    ids = [f"{prefix}{i}" for i in range(conns)]
+    put_plants(svc.port, ids, sc.name)
+    csis = csi_pool(sc)
+    counts = [0] * conns
+
+    async def main():
+        await asyncio.gather(*(_free_client(svc.port, pid, csis, seconds, counts, i)
+                               for i, pid in enumerate(ids)))
+
+    b0 = batches(svc.port)
+    c0, cpu0, t0 = process_ns(svc.proc.pid), time.process_time(), time.perf_counter()
+    asyncio.run(main())
+    wall = time.perf_counter() - t0
+    c1, cpu1 = process_ns(svc.proc.pid), time.process_time()
+    b1 = batches(svc.port)
+    steps = sum(counts)
+    return {"conns": conns, "steps": steps, "wall_s": wall, "steps_per_s": steps / wall,
+            "server_us_per_step": (c1 - c0) / steps / 1e3,
+            "server_cpu_share": (c1 - c0) / 1e9 / wall,
+            "client_us_per_step": (cpu1 - cpu0) / steps * 1e6,
+            "mean_batch": (b1[0] - b0[0]) / max(b1[1] - b0[1], 1.0)}
+
+
+# --------------------------------------------------------------------------- (c) paced
+def paced(svc_port: int, floor_port: int, sc, slots: int, back_to_back: int,
+          plant: str = "paced") -> dict:
+    """One plant paced at its slot on the service, the floor half a slot later, one client;
+    then both back to back, alternately."""
+    put_plants(svc_port, [plant], sc.name)
+    step_c, floor_c = LeanHTTP(svc_port), LeanHTTP(floor_port)
+    path = b"/v1/plants/%s/step" % plant.encode()
+    radios = Radios(sc, 1, seed=7)
+    out = {k: [] for k in ("step", "floor", "in_service", "b2b_step", "b2b_floor",
+                           "b2b_in_service")}
+    stages = {"": [], "b2b_": []}
+    first = None
+    t = time.perf_counter() + SLOT_S
+    for i in range(1 + slots + back_to_back):
+        body = json.dumps(radios.bodies()[0]).encode()  # made in the idle time
+        pacing = i <= slots
+        if pacing:
+            sleep_until(t)
+        t0 = ns()
+        step_c.send(b"POST", path, body)
+        st, reply = step_c.read()
+        t1 = ns()
+        if st != 200:
+            raise RuntimeError(f"step: {st} {reply[:300]!r}")
+        rep = json.loads(reply)
+        radios.close([rep])
+        if pacing:
+            sleep_until(t + SLOT_S / 2)
+        t2 = ns()
+        floor_c.send(b"POST", b"/step", body)
+        floor_c.read()
+        t3 = ns()
+        if first is None:
+            first = (t1 - t0) / 1e3
+        else:
+            pre = "" if pacing else "b2b_"
+            out[pre + "step"].append((t1 - t0) / 1e3)
+            out[pre + "floor"].append((t3 - t2) / 1e3)
+            out[pre + "in_service"].append(rep["timing_us"]["total"])
+            stages[pre].append(rep["timing_us"])
+        t += SLOT_S
+    step_c.close()
+    floor_c.close()
+    res = {k: stats(v) for k, v in out.items()}
+    res["first_us"] = first
+    res["stages_us"], res["b2b_stages_us"] = stage_p50(stages[""]), stage_p50(stages["b2b_"])
     return res
 
 
-def zenoh_queryable(port: int, zport: int, n: int, sc, auth: ZenohAuth | None = None) -> dict:
-    import zenoh
-
-    st, msg = LeanHTTP(port).request(b"PUT", b"/v1/plants/z", b'{"policy": "gca"}')
-    if st != 200:
-        raise RuntimeError(msg.decode())
-
-    auth = auth or ZenohAuth()
-    session = zenoh.open(zenoh_config(f"{auth.scheme}/127.0.0.1:{zport}", mode="peer",
-                                      auth=auth))
-    try:
-        for _ in range(100):
-            if list(session.get("wncs/none/step", payload=b"{}", timeout=1.0)):
-                break
-            time.sleep(0.05)
-        rng = np.random.default_rng(3)
-        lat, inside = [], []
-        rep = None
-        for s in range(n + 200):
-            body = next_body(s, rep, rng, sc)
-            t0 = time.perf_counter_ns()
-            replies = list(session.get("wncs/z/step", payload=body, timeout=5.0))
-            t1 = time.perf_counter_ns()
-            if not replies or replies[0].ok is None:
-                raise RuntimeError("zenoh step failed: " + (
-                    replies[0].err.payload.to_string() if replies else "no reply"))
-            rep = json.loads(replies[0].ok.payload.to_bytes())
-            if s >= 200:
-                lat.append((t1 - t0) / 1e3)
-                inside.append(rep["timing_us"]["total"])  # callback to reply, in the service
-        return {"n": n, "secured": auth.service_args() != [], "scheme": auth.scheme,
-                "p50": pct(lat, 50), "p99": pct(lat, 99), "max": max(lat),
-                "service_p50": pct(inside, 50),
-                "outside_p50": pct(np.subtract(lat, inside), 50)}
-    finally:
-        session.close()
-
-
 # --------------------------------------------------------------------------- report
+def verdict(value: float, goal: float) -> str:
+    return f"{'met' if value <= goal else 'missed'} (≤ {goal:g})"
 
 
 def report(res: dict) -> str:
+    u = res["unit"]["p50"]
+    U = res["unit"]
     lines = [
-        "# Step latency",
+        "# Step latency against the unit",
         "",
-        f"Measured {res['when']} by `python benchmarks/step_latency.py"
-        f"{' --quick' if res['quick'] else ''}"
-        f"{' --actor synthetic' if res.get('actor') == 'synthetic' else ''}` on {res['machine']}"
-        f" (load average before the run: {res['load']}; other jobs shared the CPUs). "
-        "HTTP server: uvicorn with the "
-        f"`{res['http_impl']}` HTTP implementation and the `{res['loop']}` event loop, one "
-        "process. "
-        + ("The actor is GCA-shaped (hidden 300, 200, 100, LayerNorm, the cascade) with "
-           "random weights" if res.get("actor") == "synthetic" else
-           "The actors are the shipped `models/gca-<scenario>.onnx`")
-        + "; onnxruntime with one intra-op thread.",
+        f"Command: `{res['command']}`",
         "",
-        "## (a) In-process step (µs)",
+        f"{res['when']}, {res['machine']}, commit {res['commit']}; load average before the "
+        f"run {res['load']}. HTTP server: {res['server']}. One run: every figure below is "
+        "from it, and × unit is against the unit measured in it.",
         "",
-        "`controller.step` on a parsed request: close slot s−1 (mKF update + predict), run "
-        "the actor, κ ⊙ a_com and the matching, build the reply. The floor is the sum of "
-        "the parts' medians measured in the same run on the same inputs, each alone and "
-        "warm; \"inside\" are the same stages as the step itself timed them (its reply's "
-        "`timing_us`; policy = actor, matching = κ ⊙ a_com and MBGM).",
+        f"**The unit** (one onnxruntime run, B = 1, one intra-op thread, of a fixed "
+        f"95→300→200→100→55 MLP): p50 {u:.1f} µs, p99 {U['p99']:.1f} µs over "
+        f"{U['n']} runs in {len(U['blocks'])} blocks between the other measurements (block "
+        f"medians {U['block_p50_min']:.1f}–{U['block_p50_max']:.1f} µs).",
         "",
-        "| scenario | step p50 | step p99 | estimator p50 (inside) | actor p50 (inside) "
-        "| matching p50 (inside) | floor | p50 / floor | body parse p50 / p99 |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "## Goals",
+        "",
+        "| goal | measured | × unit | verdict |",
+        "|---|---:|---:|---|",
     ]
+    for g in res["goals"]:
+        xu = "" if g.get("units") is None else f"{g['units']:.1f}"
+        lines.append(f"| {g['goal']} | {g['measured']} | {xu} | {g['verdict']} |")
+    lines += ["", "Capacity at 10 ms (plants over HTTP and zenoh) is measured by "
+              "`python -m sim load` (docs/results/load-*.md), not here.", "",
+              "## (a) In-process step, `InprocService.step` (µs)", "",
+              "The request dict in, the reply dict out; one plant driven by the simulator's "
+              "radio (not timed), shipped actors. First: the plant's first step in this "
+              "process (its actor's first run included); p50 and p99 over the steps after "
+              "100 of warm-up.", "",
+              "| policy | scenario | answering | p50 | × unit | p99 | p99 / p50 | first | "
+              "first / p50 | stages p50: estimator / policy / matching / total | n |",
+              "|---|---|---|---:|---:|---:|---:|---:|---:|---|---:|"]
     for r in res["inproc"]:
-        lines.append(
-            f"| {r['scenario']} | {r['step_p50']:.0f} | {r['step_p99']:.0f} | "
-            f"{r['est_p50']:.0f} ({r['inside_est_p50']:.0f}) | "
-            f"{r['act_p50']:.0f} ({r['inside_pol_p50']:.0f}) | "
-            f"{r['match_p50']:.0f} ({r['inside_match_p50']:.0f}) | "
-            f"{r['floor']:.0f} | {r['ratio']:.2f} | {r['parse_p50']:.0f} / "
-            f"{r['parse_p99']:.0f} |")
-    if res.get("inproc_batch"):
-        lines += [
-            "",
-            "## (a′) In-process, plants stepped together (µs per plant-step)",
-            "",
-            "`controller.step_batch` over 16 plants of one scenario and model (what the HTTP "
-            "front does with the requests of one event-loop iteration) against "
-            "`controller.step` on each of them, on the same requests in the same run.",
-            "",
-            "| scenario | plants | together p50 | one by one p50 | one by one / together |",
-            "|---|---|---|---|---|",
-        ]
-        for r in res["inproc_batch"]:
-            lines.append(f"| {r['scenario']} | {r['plants']} | {r['batch_p50']:.0f} | "
-                         f"{r['alone_p50']:.0f} | {r['ratio']:.2f} |")
-    h, c, z = res["http"], res["concurrent"], res.get("zenoh")
-    c1 = res.get("concurrent_alone")
-    lines += [
-        "",
-        "## (b) POST /step, one keep-alive connection, sequential (µs, L5-N5-M5)",
-        "",
-        "| n | p50 | p99 | max |", "|---|---|---|---|",
-        f"| {h['n']} | {h['p50']:.0f} | {h['p99']:.0f} | {h['max']:.0f} |",
-        "",
-        f"## (c) {c['conns']} concurrent connections (L5-N5-M5, one plant each)",
-        "",
-        "Batched: the service as shipped, stepping together the requests that arrive in "
-        "one event-loop iteration (one actor run for them all); alone: the same service "
-        "with `--no-batch`, measured after it in the same run (the baseline).",
-        "",
-        "| service | steps/s | steps | wall s | mean batch | server CPU share "
-        "| server µs per step | client CPU share | client µs per step |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for label, r in (("batched", c), ("alone (`--no-batch`)", c1)):
-        if r is None:
-            continue
-        lines.append(
-            f"| {label} | {r['steps_per_s']:.0f} | {r['steps']} | {r['wall_s']:.1f} | "
-            f"{r.get('mean_batch', 1.0):.1f} | {r.get('server_cpu_share', float('nan')):.2f} | "
-            f"{r.get('server_us_per_step', float('nan')):.0f} | "
-            f"{r['client_cpu_share']:.2f} | {r['client_us_per_step']:.0f} |")
-    if c1:
-        lines += ["", f"Batched / alone: {c['steps_per_s'] / c1['steps_per_s']:.2f}× the "
-                  "steps per second."]
-    if z:
-        lines += [
-            "",
-            "## (d) zenoh queryable `wncs/{plant}/step` round trip (µs, L5-N5-M5)",
-            "",
-            "\"In the service\" is the reply's `timing_us.total` (from the zenoh callback to "
-            "the reply written); \"outside\" the round trip less it (zenoh's threads, the "
-            "hand-over to the event loop, the network both ways)."
-            + (f" Over {z['scheme']}/ with the zenoh security options given (user/password, "
-               "TLS, ACL as set)." if z.get("secured") else ""),
-            "",
-            "| n | p50 | p99 | max | in the service p50 | outside p50 |",
-            "|---|---|---|---|---|---|",
-            f"| {z['n']} | {z['p50']:.0f} | {z['p99']:.0f} | {z['max']:.0f} | "
-            f"{z.get('service_p50', float('nan')):.0f} | "
-            f"{z.get('outside_p50', float('nan')):.0f} |",
-        ]
-    lines += ["", "Targets (issue 4, 2-core machine): in-process p50 ≤ 1.5× floor, p99 ≤ 250 µs "
-              "(5×5×5) / 700 µs (20×20×20); HTTP p50 ≤ 1 ms, p99 ≤ 2 ms; ≥ 2,500 steps/s "
-              "concurrent; zenoh p99 ≤ 1.5 ms.", ""]
+        lines.append(f"| {r['what']} | {r['scenario']} | {r['answering']} | {r['p50']:.0f} | "
+                     f"{r['p50'] / u:.1f} | {r['p99']:.0f} | {r['p99'] / r['p50']:.2f} | "
+                     f"{r['first_us']:.0f} | {r['first_us'] / r['p50']:.1f} | "
+                     f"{_stages(r['stages_us'])} | {r['n']} |")
+    lines += ["", "Stages: the reply's own `timing_us` (µs, as the controller timed them)."]
+    p = res["inproc_paced"]
+    g0 = res["inproc"][0]
+    lines += ["", "Paced at 10 ms (gca, L5-N5-M5: one step a slot, the unit half a slot "
+              "later, idle between), against the back-to-back figures above:", "",
+              "| | paced p50 | paced p99 | back to back p50 | paced / back to back |",
+              "|---|---:|---:|---:|---:|",
+              f"| step | {p['step']['p50']:.0f} | {p['step']['p99']:.0f} | {g0['p50']:.0f} | "
+              f"{p['step']['p50'] / g0['p50']:.2f} |",
+              f"| unit | {p['unit']['p50']:.1f} | {p['unit']['p99']:.1f} | {u:.1f} | "
+              f"{p['unit']['p50'] / u:.2f} |", "",
+              f"Stages p50 paced: {_stages(p['stages_us'])}; back to back: "
+              f"{_stages(g0['stages_us'])} (estimator / policy / matching / total, µs)."]
+    c = res["cpu"]
+    a = res["args"]
+    lines += ["", "## (b) Service CPU per plant-slot (µs, L5-N5-M5, gca)", "",
+              f"Lock-step rounds of {a['plants']} plants a form, {a['windows']} windows of "
+              f"{a['rounds']} rounds a form, the forms taking turns; the service's CPU (all "
+              "its threads) over a window's plant-slots. Mean batch: plants stepped by one "
+              "actor run (`wncs_step_batch_size`). In service: the replies' "
+              "`timing_us.total`.", "",
+              "| form | CPU p50 | × unit | CPU p99 | mean batch | in service p50 | p99 | "
+              "missed |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for label in FORMS:
+        r = c[label]
+        lines.append(f"| {label} | {r['cpu_us']['p50']:.0f} | {r['cpu_us']['p50'] / u:.1f} | "
+                     f"{r['cpu_us']['p99']:.0f} | {r['mean_batch']:.1f} | "
+                     f"{r['in_service_us']['p50']:.0f} | {r['in_service_us']['p99']:.0f} | "
+                     f"{r['missed']} |")
+    f = res["http_free"]
+    lines += ["", f"{f['conns']} free-running HTTP connections (each sends its next slot when "
+              f"its reply is in; 80 % of the scheduled packets arrive): {f['steps_per_s']:.0f} "
+              f"steps/s over {f['wall_s']:.1f} s, service CPU {f['server_us_per_step']:.0f} µs "
+              f"a step ({f['server_us_per_step'] / u:.1f} × unit; share of a core "
+              f"{f['server_cpu_share']:.2f}), mean batch {f['mean_batch']:.1f}; the client "
+              f"{f['client_us_per_step']:.0f} µs a step on the same cores."]
+    q = res["paced"]
+    lines += ["", "## (c) One plant paced at its 10 ms slot: POST /step against the floor (µs)",
+              "", "The floor: a plain ASGI app on the same server stack "
+              f"({res['server']}, same settings), answering {a['floor_bytes']} bytes to any "
+              "request; the same client (one blocking keep-alive socket, TCP_NODELAY) sends "
+              "the plant's slot to the service and the same body to the floor half a slot "
+              "later; then both back to back, alternately. In service: the reply's "
+              "`timing_us.total` (request received to reply written).", "",
+              "| | step p50 | step p99 | floor p50 | floor p99 | p50 / floor | p99 / floor | "
+              "in service p50 | step − floor − in service, p50 | n |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for label, pre in (("paced", ""), ("back to back", "b2b_")):
+        s, fl, ins = q[pre + "step"], q[pre + "floor"], q[pre + "in_service"]
+        lines.append(f"| {label} | {s['p50']:.0f} | {s['p99']:.0f} | {fl['p50']:.0f} | "
+                     f"{fl['p99']:.0f} | {s['p50'] / fl['p50']:.2f} | {s['p99'] / fl['p99']:.2f} | "
+                     f"{ins['p50']:.0f} | {s['p50'] - fl['p50'] - ins['p50']:.0f} | {s['n']} |")
+    lines += ["", f"Stages in the service p50, paced: {_stages(q['stages_us'])}; back to back: "
+              f"{_stages(q['b2b_stages_us'])} (estimator / policy / matching / total, µs). "
+              f"The plant's first step over HTTP: {q['first_us']:.0f} µs."]
     if res.get("notes"):
-        lines += ["## Notes", "", *res["notes"], ""]
+        lines += ["", "## Notes", "", *[f"- {x}" for x in res["notes"]]]
+    lines.append("")
     return "\n".join(lines)
+
+
+def _stages(st: dict) -> str:
+    return " / ".join(f"{st.get(k, float('nan')):.0f}"
+                      for k in ("estimator", "policy", "matching", "total"))
+
+
+def goals(res: dict) -> list[dict]:
+    u = res["unit"]["p50"]
+    out = []
+    for (what, name, _, goal), r in zip(INPROC, res["inproc"], strict=True):
+        if goal is not None:
+            x = r["p50"] / u
+            out.append({"goal": f"in-process p50, {what} at {name}: ≤ {goal:g}× unit",
+                        "measured": f"{r['p50']:.0f} µs", "units": x,
+                        "verdict": verdict(x, goal)})
+    for r in res["inproc"][:3]:
+        x = r["p99"] / r["p50"]
+        out.append({"goal": f"in-process p99 ≤ 2× p50, {r['what']} at {r['scenario']}",
+                    "measured": f"p99 {r['p99']:.0f} µs, {x:.2f}× p50", "units": None,
+                    "verdict": verdict(x, 2.0)})
+    for r in res["inproc"][:3]:
+        out.append({"goal": f"first step as fast as the thousandth, {r['what']} at "
+                    f"{r['scenario']} (read: ≤ the p99)",
+                    "measured": f"{r['first_us']:.0f} µs, {r['first_us'] / r['p50']:.1f}× p50",
+                    "units": None,
+                    "verdict": "met" if r["first_us"] <= r["p99"] else "missed"})
+    for label in ("zenoh aggregated JSON", "zenoh aggregated binary"):
+        x = res["cpu"][label]["cpu_us"]["p50"]
+        out.append({"goal": f"service CPU per plant-slot, {label} (lock-step, "
+                    f"{res['args']['plants']} plants): ≤ {GOAL_ZENOH_US:g} µs",
+                    "measured": f"{x:.0f} µs", "units": x / u,
+                    "verdict": verdict(x, GOAL_ZENOH_US)})
+    x = res["http_free"]["server_us_per_step"]
+    out.append({"goal": f"service CPU per plant-slot, HTTP, {res['http_free']['conns']} "
+                f"free-running connections: ≤ {GOAL_HTTP_US:g} µs",
+                "measured": f"{x:.0f} µs", "units": x / u, "verdict": verdict(x, GOAL_HTTP_US)})
+    x = res["cpu"]["HTTP"]["cpu_us"]["p50"]
+    out.append({"goal": f"the same, HTTP lock-step ({res['args']['plants']} connections): "
+                f"≤ {GOAL_HTTP_US:g} µs", "measured": f"{x:.0f} µs", "units": x / u,
+                "verdict": verdict(x, GOAL_HTTP_US)})
+    q = res["paced"]
+    x = q["step"]["p50"] / q["floor"]["p50"]
+    out.append({"goal": f"paced /step round trip p50 ≤ {GOAL_PACED_P50:g}× the floor's",
+                "measured": f"{q['step']['p50']:.0f} µs against {q['floor']['p50']:.0f}: "
+                f"{x:.2f}×", "units": q["step"]["p50"] / u,
+                "verdict": verdict(x, GOAL_PACED_P50)})
+    x = q["step"]["p99"] / q["floor"]["p99"]
+    out.append({"goal": f"paced /step round trip p99 ≤ {GOAL_PACED_P99:g}× the floor's",
+                "measured": f"{q['step']['p99']:.0f} µs against {q['floor']['p99']:.0f}: "
+                f"{x:.2f}×", "units": q["step"]["p99"] / u,
+                "verdict": verdict(x, GOAL_PACED_P99)})
+    return out
+
+
+def commit() -> str:
+    try:
+        out = subprocess.run(["git", "-C", str(ROOT), "describe", "--always", "--dirty"],
+                             capture_output=True, text=True, timeout=10)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="fewer samples (smoke run)")
-    p.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "step-latency.md")
-    p.add_argument("--json", type=Path, help="also write the raw figures here")
-    p.add_argument("--skip-zenoh", action="store_true")
-    p.add_argument("--note", action="append", default=[], help="a line for the Notes section")
-    p.add_argument("--actor", choices=["shipped", "synthetic"], default="shipped",
-                   help="the shipped models/gca-<scenario>.onnx, or a random GCA-shaped one")
-    add_zenoh_options(p, service=True)  # (d) over a service secured with these files
+    p.add_argument("--quick", action="store_true", help="a short run (a smoke test)")
+    p.add_argument("--server", choices=["uvicorn", "granian"],
+                   help="HTTP server of the service and the floor (default: the service's)")
+    p.add_argument("--plants", type=int, default=16, help="(b) plants a form")
+    p.add_argument("--floor-bytes", type=int, default=400, help="(c) the floor's reply size")
+    p.add_argument("--out", type=Path, default=None,
+                   help="write the report here (.md) and the figures beside it (.json)")
+    p.add_argument("--note", action="append", default=[], help="a line for the Notes")
+    add_zenoh_options(p, service=True)  # (b) over a service secured with these files
     a = p.parse_args(argv)
     auth = ZenohAuth.from_args(a)
-    n = 500 if a.quick else 3000
-    res = {
-        "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "quick": a.quick,
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python "
-        f"{platform.python_version()}",
-        "load": " ".join(f"{x:.2f}" for x in os.getloadavg()),
-        "http_impl": "httptools" if _has("httptools") else "h11",
-        "loop": "uvloop" if _has("uvloop") else "asyncio",
-        "inproc": [], "notes": [f"- {n}" for n in a.note], "actor": a.actor,
-    }
-    synthetic = a.actor == "synthetic"
-    with tempfile.TemporaryDirectory() as tmp:
-        model_dir = Path(tmp) if synthetic else ROOT / "models"
-        for name in ("L5-N5-M5", "L20-N20-M20"):
-            res["inproc"].append(in_process(name, n, model_dir, synthetic))
-            print(res["inproc"][-1], flush=True)
-        res["inproc_batch"] = []
-        for name in ("L5-N5-M5", "L20-N20-M20"):
-            res["inproc_batch"].append(
-                in_process_batch(name, n // 10, model_dir, synthetic))
-            print(res["inproc_batch"][-1], flush=True)
-        sc = load(ROOT / "scenarios" / "L5-N5-M5.json")
-        port = free_port()
-        zport = None if a.skip_zenoh else free_port()
-        proc = start_service(model_dir, port, zport, auth=auth)
-        try:
-            res["http"] = http_sequential(port, n, sc)
-            print(res["http"], flush=True)
-            res["concurrent"] = concurrent_on(proc, port, sc, 3.0 if a.quick else 8.0)
-            print(res["concurrent"], flush=True)
-            if zport is not None:
-                res["zenoh"] = zenoh_queryable(port, zport, n, sc, auth)
-                print(res["zenoh"], flush=True)
-        finally:
-            proc.terminate()
-            proc.wait(timeout=20)
-        # the baseline of (c) in the same run: the same service stepping each request alone
-        port = free_port()
-        proc = start_service(model_dir, port, None, batch=False)
-        try:
-            res["concurrent_alone"] = concurrent_on(proc, port, sc, 3.0 if a.quick else 8.0)
-            print(res["concurrent_alone"], flush=True)
-        finally:
-            proc.terminate()
-            proc.wait(timeout=20)
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(report(res))
-    if a.json:
-        a.json.write_text(json.dumps(res, indent=1))
-    print(f"wrote {a.out}")
+    q = a.quick
+    a.windows, a.rounds = (4, 10) if q else (20, 20)
+    n, paced_slots, b2b = (300, 200, 200) if q else (3000, 2000, 1000)
+    cmd = "python -m benchmarks.step_latency" + (" --quick" if q else "") + (
+        f" --server {a.server}" if a.server else "") + (f" --out {a.out}" if a.out else "")
+    from service.config import Settings
+
+    server = a.server or Settings().server
+    res = {"command": cmd, "args": {k: str(v) if isinstance(v, Path) else v
+                                    for k, v in vars(a).items()},
+           "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+           "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python "
+           f"{platform.python_version()}", "commit": commit(),
+           "load": " ".join(f"{x:.2f}" for x in os.getloadavg()),
+           "server": {"uvicorn": "uvicorn (httptools, uvloop)",
+                      "granian": "granian (embedded, uvloop)"}[server],
+           "notes": a.note}
+    unit = Unit()
+    unit_runs = 300 if q else 2000
+    unit.block("start", unit_runs)
+    res["inproc"] = []
+    for what, name, policy, _ in INPROC:
+        unit.block(f"before {what} {name}", unit_runs)
+        r = in_process(name, policy, n)
+        res["inproc"].append(r)
+        print({k: v for k, v in r.items() if k not in ("svc", "radios")}, flush=True)
+    res["inproc_paced"] = in_process_paced(unit, res["inproc"][0], paced_slots // 4)
+    print(res["inproc_paced"], flush=True)
+    for r in res["inproc"]:
+        del r["svc"], r["radios"]
+    gc.collect()
+    sc = load(scenario_path("L5-N5-M5"))
+    env = {"WNCS_LOG_LEVEL": "warning"}
+    server_args = ["--server", server]
+    endpoint = f"{auth.scheme}/127.0.0.1:{free_port()}"
+    with ServiceProcess(free_port(), ["--zenoh", "--listen", endpoint, *auth.service_args(),
+                                      *server_args], env=env) as svc, \
+            FloorProcess(free_port(), [*server_args, "--reply-bytes", str(a.floor_bytes)],
+                         env=env) as floor:
+        res["paced"] = paced(svc.port, floor.port, sc, paced_slots, b2b)
+        print(res["paced"], flush=True)
+        unit.block("after (c)", unit_runs)
+        res["cpu"] = service_cpu(svc, endpoint, sc, a.plants, a.windows, a.rounds, auth)
+        print(json.dumps(res["cpu"]), flush=True)
+        res["http_free"] = http_free(svc, sc, 16, 3.0 if q else 8.0)
+        print(res["http_free"], flush=True)
+    unit.block("end", unit_runs)
+    res["unit"] = unit.summary()
+    res["goals"] = goals(res)
+    text = report(res)
+    print(text)
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(text)
+        a.out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
+        print(f"wrote {a.out} and {a.out.with_suffix('.json')}")
     return 0
-
-
-def _has(mod: str) -> bool:
-    import importlib.util
-
-    return importlib.util.find_spec(mod) is not None
 
 
 if __name__ == "__main__":
