@@ -418,8 +418,13 @@ def main(argv=None) -> int:
     if getattr(args, "frames", "per-device") == "per-device" \
             and getattr(args, "encoding", "json") != "json":
         ap.error("--encoding binary is for --frames aggregated (per-device messages are JSON)")
+    from .service_proc import stopped_on_signals
+
     try:
-        return args.fn(args)
+        # SIGTERM and SIGHUP unwind as SIGINT does: what a command started (a service,
+        # workers, zenoh sessions) is stopped on the way out
+        with stopped_on_signals():
+            return args.fn(args)
     except (ScenarioError, PolicyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -30,6 +30,7 @@ import json
 import multiprocessing as mp
 import os
 import resource
+import signal
 import socket
 import struct
 import sys
@@ -456,6 +457,9 @@ def _worker(args):
     from wncs.scenario import load
 
     sc = _SCENARIOS.get(scenario_path) or load(scenario_path)
+    # forked with the parent's handlers (sim.service_proc.stopped_on_signals): the pool's
+    # SIGTERM ends a worker at once
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     gc.freeze()  # what the parent built stays out of the collector's way
     c0 = cpu_seconds()
     if connect:
@@ -484,7 +488,8 @@ def _stall_probe(stop, out) -> None:
     The probe may run on any CPU: a stall of one CPU while another is free goes unseen
     here (the steal column of :func:`stage` counts the hypervisor's share)."""
     n, worst = 0, 0.0
-    while not stop.is_set():
+    parent = os.getppid()
+    while not stop.is_set() and os.getppid() == parent:  # nor outlive a killed parent
         t = time.perf_counter()
         time.sleep(0.001)
         late = (time.perf_counter() - t - 0.001) * 1e3

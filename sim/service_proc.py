@@ -1,7 +1,17 @@
-"""Start, stop and restart a service process for the harness (loopback only)."""
+"""Start, stop and restart a service process for the harness (loopback only).
+
+A service started here does not outlive what started it, whatever way that ends: a
+``finally`` or ``with`` stops it on exceptions, :func:`stopped_on_signals` turns SIGTERM
+and SIGHUP into an exception so that those run (the simulator's commands run under it),
+an exit hook stops whatever is still running at interpreter exit, and on Linux the
+child asks the kernel for SIGTERM when its parent dies (``PR_SET_PDEATHSIG``: a
+``kill -9`` of the parent too).
+"""
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import http.client
 import json
 import os
@@ -10,7 +20,63 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+
+# Run by the child before it becomes the command: SIGTERM when the parent dies, and no
+# command at all when the parent died before that was asked for (its pid in argv[1]).
+_DIE_WITH_PARENT = (
+    "import ctypes, os, signal, sys\n"
+    "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG\n"
+    "os.getppid() == int(sys.argv[1]) or sys.exit(1)\n"
+    "os.execv(sys.executable, [sys.executable, *sys.argv[2:]])\n")
+
+
+def with_parent(argv: list[str]) -> list[str]:
+    """``[sys.executable, *args]`` made to end with this process: on Linux, started from the
+    main thread, the child gets SIGTERM when this process dies (the kernel ties the signal
+    to the thread that started the child, so only the main thread, which lives as long as
+    the process, may ask for it); elsewhere ``argv`` unchanged."""
+    if (not sys.platform.startswith("linux") or argv[0] != sys.executable
+            or threading.current_thread() is not threading.main_thread()):
+        return argv
+    return [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), *argv[1:]]
+
+
+@contextlib.contextmanager
+def stopped_on_signals(signals=(signal.SIGTERM, signal.SIGHUP)):
+    """Within this block (in the main thread), ``signals`` end the process as SIGINT does:
+    by an exception (``SystemExit(128 + signal)``), so that every ``finally`` and ``with``
+    on the way out stops what it started. The first of them, or SIGINT, ignores the rest
+    until the block is left: a second ``kill`` (or Ctrl-C) does not cut that cleanup
+    short (each stop is bounded; SIGKILL still ends it at once)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = (*signals, signal.SIGINT)
+
+    def handler(signum, _frame):
+        for s in caught:
+            signal.signal(s, signal.SIG_IGN)
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise SystemExit(128 + signum)
+
+    old = {s: signal.signal(s, handler) for s in caught}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+_RUNNING: set = set()  # the ServiceProcess objects whose child may still run
+
+
+@atexit.register
+def _stop_running() -> None:
+    for svc in list(_RUNNING):
+        svc.stop()
 
 
 def free_port() -> int:
@@ -44,8 +110,19 @@ class ServiceProcess:
                 self._out.close()
             log = self._out = tempfile.TemporaryFile()
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service", "--host", "127.0.0.1", "--port", str(self.port),
-             *self.args], stdout=log, stderr=subprocess.STDOUT, env=self.env)
+            with_parent([sys.executable, "-m", "service", "--host", "127.0.0.1", "--port",
+                         str(self.port), *self.args]),
+            stdout=log, stderr=subprocess.STDOUT, env=self.env)
+        if self.log_path:
+            log.close()  # the child has it
+        _RUNNING.add(self)
+        try:
+            self._await_ready(timeout_s)
+        except BaseException:  # not ready, or interrupted while waiting: not left behind
+            self.stop()
+            raise
+
+    def _await_ready(self, timeout_s: float) -> None:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
             if self.proc.poll() is not None:
@@ -62,7 +139,6 @@ class ServiceProcess:
             except (OSError, ValueError, http.client.HTTPException):
                 pass
             time.sleep(0.1)
-        self.stop()
         raise RuntimeError(f"the service was not ready within {timeout_s:.0f} s")
 
     def _last_line(self) -> str:
@@ -74,7 +150,10 @@ class ServiceProcess:
         return f": {lines[-1]}" if lines else ""
 
     def stop(self, kill: bool = False, timeout_s: float = 10.0) -> None:
+        """SIGTERM (the service saves its state and exits), SIGKILL after ``timeout_s``;
+        ``kill``: SIGKILL at once."""
         if self.proc is None or self.proc.poll() is not None:
+            _RUNNING.discard(self)
             return
         self.proc.send_signal(signal.SIGKILL if kill else signal.SIGTERM)
         try:
@@ -82,6 +161,7 @@ class ServiceProcess:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
+        _RUNNING.discard(self)
 
     def restart(self, kill: bool = True) -> None:
         self.stop(kill=kill)

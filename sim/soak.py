@@ -50,7 +50,7 @@ from .load import (
     _steal_ms,
     cpu_seconds,
 )
-from .service_proc import ServiceProcess, free_port
+from .service_proc import ServiceProcess, free_port, with_parent
 from .transports import HttpTransport, parse_drops
 
 COUNTS = ("opened", "sent", "answered", "over_budget", "late", "service_missed", "fallbacks")
@@ -189,16 +189,17 @@ def zenoh_retry_config(path: Path, retry_ms: int = RETRY_MS) -> Path:
 
 def drive(transport: str, sc, plants, slots: int, slot_ms: float, t0: float, tally: Tally, *,
           url: str, spec: dict, connect: str | None = None, token: str | None = None,
-          phases=None, zenoh_config: str | None = None, stop: threading.Event | None = None,
-          created: threading.Event | None = None) -> None:
+          phases=None, zenoh_config: str | None = None, zenoh_auth=None,
+          stop: threading.Event | None = None, created: threading.Event | None = None) -> None:
     """Create ``plants`` (``(episode, plant id)`` pairs) with ``spec`` and run them paced at
     ``slot_ms`` from ``t0`` (perf_counter) for ``slots`` slots, or until ``stop`` is set.
 
     Over HTTP each plant steps on its own keep-alive connection, made anew (at most once
     a slot) when it is gone; over zenoh every device has its own key on a client session
     of ``connect`` (``zenoh_config``: a JSON5 file applied first, such as
-    :func:`zenoh_retry_config`'s). ``created`` is set once the plants exist. What became
-    of every slot goes into ``tally``.
+    :func:`zenoh_retry_config`'s; ``zenoh_auth``: the :class:`sim.transports.ZenohAuth`
+    it presents to a secured service). ``created`` is set once the plants exist. What
+    became of every slot goes into ``tally``.
     """
     from .harness import ReplyError, reply_channels
 
@@ -206,10 +207,14 @@ def drive(transport: str, sc, plants, slots: int, slot_ms: float, t0: float, tal
     groups = _phase_groups(plants, phases or [0.0] * len(plants), sc, spec.get("seed", 0))
     tr = None
     if transport == "zenoh":
+        from dataclasses import replace
+
         from .transports import ZenohAuth, ZenohTransport
 
-        tr = ZenohTransport(connect, create_url=url, token=token,
-                            auth=ZenohAuth(config=str(zenoh_config)) if zenoh_config else None)
+        auth = zenoh_auth
+        if zenoh_config:
+            auth = replace(auth or ZenohAuth(), config=str(zenoh_config))
+        tr = ZenohTransport(connect, create_url=url, token=token, auth=auth)
         for _, pid in plants:
             tr.create(pid, spec, sc.M, sc.N, settle_s=0.0)
         time.sleep(0.3)  # the declarations reach the router
@@ -402,9 +407,9 @@ class Relay:
 
     def start(self, timeout_s: float = 30.0) -> float:
         """Start it and wait until it listens; returns that moment (perf_counter)."""
-        self.proc = subprocess.Popen([sys.executable, "-m", "sim.soak", "--relay",
-                                      self.endpoint], stdout=subprocess.PIPE,
-                                     stderr=subprocess.DEVNULL)
+        self.proc = subprocess.Popen(with_parent([sys.executable, "-m", "sim.soak", "--relay",
+                                                  self.endpoint]),
+                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
         ready, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
         line = self.proc.stdout.readline() if ready else b""
         if line.strip() != b"ready":
@@ -643,15 +648,30 @@ def _loadavg() -> float | None:
         return None
 
 
+class ParentGone:
+    """The ``stop`` of a forked worker's :func:`drive`: set once the process that forked it
+    has gone (killed, even with SIGKILL), so that no traffic outlives the soak."""
+
+    def __init__(self):
+        self.ppid = os.getppid()
+
+    def is_set(self) -> bool:
+        return os.getppid() != self.ppid
+
+
 def _soak_worker(args):
-    transport, url, connect, plants, phases, scenario_path, spec, slots, slot_ms, t0, token = args
+    (transport, url, connect, plants, phases, scenario_path, spec, slots, slot_ms, t0, token,
+     zenoh_auth) = args
     from .load import _SCENARIOS
 
+    # forked with the parent's handlers: the pool's SIGTERM ends a worker at once
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     sc = _SCENARIOS[scenario_path]
     tally = Tally(t0)
     c0 = cpu_seconds()
     drive(transport, sc, plants, slots, slot_ms, t0, tally, url=url, spec=spec,
-          connect=connect, token=token, phases=phases)
+          connect=connect, token=token, phases=phases, zenoh_auth=zenoh_auth,
+          stop=ParentGone())
     return tally.packed(), cpu_seconds() - c0, tally.examples
 
 
@@ -700,11 +720,16 @@ def soak(transport: str, plants: int, minutes: float, slot_ms: float, scenario_p
          policy: str = "gca", seed: int = 0, url: str | None = None,
          connect: str | None = None, service_pid: int | None = None, workers: int = 2,
          warmup_s: float | None = None, sample_s: float = 5.0, state_every: int = 100,
-         token: str | None = None, service_log: str | None = None, log=print) -> dict:
+         token: str | None = None, service_log: str | None = None, zenoh_auth=None,
+         log=print) -> dict:
     """Paced traffic of ``plants`` plants for ``minutes`` against the service at ``url``
     (``service_pid`` for its memory and CPU) or, without ``url``, one started here with a
     state directory written every ``state_every`` slots (0: none), its log read for errors
-    (and kept at ``service_log``).
+    (and kept at ``service_log``). Over zenoh the devices present ``zenoh_auth``
+    (:class:`sim.transports.ZenohAuth`); a service started here is secured by it (its
+    credentials the one user, its certificate the service's, its ACL), as ``sim demo``
+    does. The service started here is stopped however the soak ends (an exception,
+    SIGINT, or SIGTERM under :func:`sim.service_proc.stopped_on_signals`).
 
     Returns the figures described in docs/simulator.md ("Chaos and soak").
     """
@@ -722,21 +747,24 @@ def soak(transport: str, plants: int, minutes: float, slot_ms: float, scenario_p
         args = ["--state-dir", os.path.join(tmp.name, "state"), "--state-every",
                 str(state_every)] if state_every else []
         if transport == "zenoh":
-            connect = f"tcp/127.0.0.1:{free_port()}"
-            args += ["--zenoh", "--listen", connect]
+            secured = zenoh_auth.service_args() if zenoh_auth is not None else []
+            scheme = zenoh_auth.scheme if zenoh_auth is not None else "tcp"
+            connect = f"{scheme}/127.0.0.1:{free_port()}"
+            args += ["--zenoh", "--listen", connect, *secured]
         log_path = os.path.join(tmp.name, "service.log")
         svc = ServiceProcess(free_port(), args, log_path=log_path)
-        svc.start()
-        url, service_pid = svc.url, svc.proc.pid
     try:
+        if svc is not None:
+            svc.start()
+            url, service_pid = svc.url, svc.proc.pid
         raw = _traffic(transport, plants, duration, slot_ms, sc, scenario_path,
                        _spec(sc, policy, seed, slot_ms), url, connect, service_pid, workers,
-                       sample_s, token, log)
+                       sample_s, token, log, zenoh_auth)
         n_errs, errs = log_errors(log_path) if log_path else (None, None)
     finally:
         if svc is not None:
             svc.stop()
-            if service_log:
+            if service_log and os.path.exists(log_path):
                 shutil.copyfile(log_path, service_log)
         if tmp is not None:
             tmp.cleanup()
@@ -752,7 +780,7 @@ def soak(transport: str, plants: int, minutes: float, slot_ms: float, scenario_p
 
 
 def _traffic(transport, n, duration, slot_ms, sc, scenario_path, spec, url, connect,
-             service_pid, workers, sample_s, token, log) -> dict:
+             service_pid, workers, sample_s, token, log, zenoh_auth=None) -> dict:
     """Run the soak's traffic in forked workers and sample the service beside it."""
     slots = int(math.ceil(duration * 1e3 / slot_ms))
     ids = [f"soak{i}" for i in range(n)]
@@ -785,7 +813,7 @@ def _traffic(transport, n, duration, slot_ms, sc, scenario_path, spec, url, conn
     with mp.get_context("fork").Pool(workers) as pool:
         res = pool.map_async(_soak_worker, [
             (transport, url, connect, plants, ph, scenario_path, spec, slots, slot_ms, t0,
-             token) for plants, ph in zip(share, phases, strict=True)])
+             token, zenoh_auth) for plants, ph in zip(share, phases, strict=True)])
         k = 0
         while not res.ready():
             res.wait(max(0.0, t0 + k * sample_s - time.perf_counter()))
@@ -1006,6 +1034,8 @@ def write_report(res: dict, path: str, command: str) -> dict:
 
 def add_parser(sub) -> None:
     """``python -m sim soak`` on the simulator's subcommands."""
+    from .transports import add_zenoh_options
+
     sk = sub.add_parser("soak", help="paced traffic for many minutes: memory, p99 drift, errors")
     sk.add_argument("--transport", choices=["http", "zenoh"], default="http")
     sk.add_argument("--plants", type=int, default=20)
@@ -1033,6 +1063,7 @@ def add_parser(sub) -> None:
     sk.add_argument("--out", default=None,
                     help="add the run to this Markdown report (and the .json beside it)")
     sk.add_argument("--json", action="store_true", help="print the figures as one object")
+    add_zenoh_options(sk, service=True)
     sk.set_defaults(fn=cmd_soak)
 
 
@@ -1052,6 +1083,9 @@ def _command(args) -> str:
         out.append(f"--state-every {args.state_every}")
     if args.warmup_s is not None:
         out.append(f"--warmup-s {args.warmup_s:g}")
+    # which protections the zenoh traffic went through (the files' names are the machine's)
+    out += [f"--zenoh-{f} FILE" for f in ("credentials", "ca", "cert", "key", "config", "acl")
+            if getattr(args, f"zenoh_{f}", None)]
     if args.out:
         out.append(f"--out {args.out}")
     return " ".join(out)
@@ -1062,6 +1096,7 @@ def cmd_soak(args) -> int:
     from wncs.scenario import load
 
     from .paths import scenario_path
+    from .transports import ZenohAuth
 
     path = str(scenario_path(args.scenario))
     load(path)  # refuse a bad scenario before any traffic
@@ -1070,6 +1105,17 @@ def cmd_soak(args) -> int:
               file=sys.stderr)
         return 2
     quiet = args.json
+    auth = ZenohAuth.from_args(args)
+    if args.transport == "zenoh" and args.url is None:
+        try:
+            auth.service_args()  # refuse options that cannot secure a service started here
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    elif args.url is not None and auth.acl is not None:
+        print("error: --zenoh-acl is for the service started here (not with --url)",
+              file=sys.stderr)
+        return 2
     try:
         res = soak(args.transport, args.plants, args.minutes, args.slot_ms, path,
                    policy=args.policy, seed=args.seed, url=args.url,
@@ -1077,6 +1123,7 @@ def cmd_soak(args) -> int:
                    service_pid=args.service_pid, workers=args.workers,
                    warmup_s=args.warmup_s, state_every=args.state_every, token=args.token,
                    service_log=args.service_log,
+                   zenoh_auth=auth if args.transport == "zenoh" else None,
                    log=(lambda *_: None) if quiet else print)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -1,5 +1,6 @@
 """Chaos under paced load (slow): the service killed with SIGKILL and restarted from its state
-directory, the devices' zenoh router killed and restarted; and a short soak.
+directory, the devices' zenoh router killed and restarted; and a short soak. And the soak
+itself killed: nothing it started outlives it.
 
 The runs are :mod:`sim.soak`'s; these tests judge their figures. Waits are bounded for
 liveness only (far beyond the time they take); nothing here asserts a speed.
@@ -8,16 +9,18 @@ liveness only (far beyond the time they take); nothing here asserts a speed.
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
 from sim.paths import default_scenario_path
 from sim.soak import kill_restart, relay_restart
 from wncs.scenario import load
-
-pytestmark = pytest.mark.slow
 
 EVERY = 10  # the service persists every S slots
 
@@ -31,6 +34,7 @@ def _no_server_errors(totals):
     assert not any(s.startswith("5") for s in totals["non_2xx"]), totals["non_2xx"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
 def test_kill_9_restart_resumes_every_plant_at_its_slot(sc, tmp_path, transport):
     res = kill_restart(transport, sc, tmp_path, plants=3, every=EVERY, log=print)
@@ -56,6 +60,7 @@ def test_kill_9_restart_resumes_every_plant_at_its_slot(sc, tmp_path, transport)
     assert res["log_errors"] == [], res["log_errors"][:5]
 
 
+@pytest.mark.slow
 def test_zenoh_relay_restart_resumes_traffic_and_no_plant_wedges(sc, tmp_path):
     res = relay_restart(sc, tmp_path, plants=3, down_slots=100, log=print)
     print(json.dumps(res["plants"], indent=1), f"relay down {res['down_s']:.2f} s")
@@ -81,6 +86,7 @@ def _soak_cli(tmp_path, transport):
     return json.loads(p.stdout), out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
 def test_short_soak_reports_every_figure_and_nothing_errored(tmp_path, transport):
     rep, out = _soak_cli(tmp_path, transport)
@@ -114,3 +120,131 @@ def test_short_soak_reports_every_figure_and_nothing_errored(tmp_path, transport
     assert doc["date"] and "commit" in doc["git"] and doc["steps"] == rep["steps"]
     text = out.read_text()
     assert f"## {transport.upper()}: 2 plants" in text and "p99 drift" in text
+
+
+# --------------------------------------------------------------------------- no orphans
+
+
+def _children() -> dict[int, list[int]]:
+    """ppid → pids of every process now (from /proc)."""
+    out: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            # the command name is in parentheses and may hold spaces: split after it
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        out.setdefault(ppid, []).append(int(d.name))
+    return out
+
+
+def _tree(pid: int) -> dict[int, str]:
+    """The descendants of ``pid`` and their command lines."""
+    kids, out, todo = _children(), {}, [pid]
+    while todo:
+        for c in kids.get(todo.pop(), []):
+            try:
+                out[c] = (Path(f"/proc/{c}/cmdline").read_bytes()
+                          .replace(b"\0", b" ").decode(errors="replace"))
+            except OSError:
+                continue
+            todo.append(c)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    """Running (a zombie is not: nobody may be there to reap an orphan in a container)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def _wait(cond, timeout_s, what):
+    """A bound for liveness only, far beyond the time it takes."""
+    end = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f"not within {timeout_s:.0f} s: {what}")
+        time.sleep(0.1)
+
+
+@pytest.mark.parametrize("how", [
+    "SIGTERM to the soak", "SIGTERM to every soak process (pkill -f)", "SIGINT to its group",
+    pytest.param("SIGKILL to the soak", marks=pytest.mark.slow)])
+def test_killed_soak_leaves_no_service_or_worker_behind(tmp_path, how):
+    """``python -m sim soak`` killed mid-run: the service it started and its load workers
+    go with it, however it was killed (a SIGKILL too: the service asked the kernel for a
+    SIGTERM when its parent dies, and the workers stop once their parent is gone)."""
+    p = subprocess.Popen(
+        [sys.executable, "-m", "sim", "soak", "--plants", "2", "--minutes", "10",
+         "--slot-ms", "10", "--workers", "1", "--policy", "sa_aoi+sa_lqr"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        # the workers fork once the service is ready: then everything the soak starts runs
+        def up():
+            tree = _tree(p.pid)
+            service = [c for c, cmd in tree.items() if " -m service " in cmd]
+            workers = [c for c, cmd in tree.items() if " -m sim soak " in cmd]
+            return (service and workers and tree) or p.poll() is not None
+        _wait(up, 120, "the soak's service and workers running")
+        assert p.poll() is None, p.stderr.read().decode()[-2000:]
+        time.sleep(1.0)  # some slots stepped
+        tree = _tree(p.pid)
+        assert any(" -m service " in c for c in tree.values()), tree
+        if how == "SIGTERM to the soak":
+            os.kill(p.pid, signal.SIGTERM)
+        elif how.startswith("SIGTERM to every"):
+            for pid in [p.pid, *(c for c, cmd in tree.items() if " -m sim soak " in cmd)]:
+                os.kill(pid, signal.SIGTERM)
+        elif how.startswith("SIGINT"):
+            os.killpg(p.pid, signal.SIGINT)
+        else:
+            os.kill(p.pid, signal.SIGKILL)
+        p.wait(60)
+        _wait(lambda: not any(map(_alive, tree)), 60,
+              f"every process the soak started gone: {[tree[c] for c in tree if _alive(c)]}")
+        if how != "SIGKILL to the soak":  # it ended by its own exit, not the kernel's kill
+            assert p.returncode in (1, 130, 128 + signal.SIGTERM, -signal.SIGINT), p.returncode
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def test_soak_over_zenoh_secured_by_credentials_and_mutual_tls(tmp_path):
+    """``sim soak --transport zenoh`` with the security options of ``sim run``/``load``: the
+    service it starts takes them (the credentials its one user, the certificate its own,
+    mutual TLS), the devices present them, and the slots are served."""
+    from zenoh_pki import CA, credentials
+
+    _, creds = credentials(tmp_path / "users", {"device": "s3cret-of-the-soak"})
+    ca = CA(tmp_path / "ca")
+    cert, key = ca.issue("wncs-service")
+    out = tmp_path / "soak.md"
+    p = subprocess.run(
+        [sys.executable, "-m", "sim", "soak", "--transport", "zenoh", "--plants", "1",
+         "--minutes", str(4 / 60), "--slot-ms", "10", "--workers", "1",
+         "--policy", "sa_aoi+sa_lqr", "--zenoh-credentials", str(creds["device"]),
+         "--zenoh-ca", str(ca.pem), "--zenoh-cert", str(cert), "--zenoh-key", str(key),
+         "--json", "--out", str(out)], capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rep = json.loads(p.stdout)
+    assert rep["errors"] == 0 and rep["answered"] > 0, rep
+    assert rep["service_log_errors"] == 0, rep["service_log_excerpt"]
+    doc = json.loads(out.with_suffix(".json").read_text())["zenoh-1"]
+    for flag in ("credentials", "ca", "cert", "key"):  # named, the machine's paths not
+        assert f"--zenoh-{flag} FILE" in doc["command"], doc["command"]
+    text = out.read_text()
+    assert not any(str(f) in text for f in (creds["device"], ca.pem, cert, key)), text
+
+
+def test_soak_refuses_zenoh_options_that_cannot_secure_its_service(tmp_path):
+    ca = tmp_path / "ca.pem"
+    ca.write_text("not read: the options are refused first")
+    p = subprocess.run([sys.executable, "-m", "sim", "soak", "--transport", "zenoh",
+                        "--zenoh-ca", str(ca), "--minutes", "0.1"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "--zenoh-cert" in p.stderr, p.stderr
