@@ -362,3 +362,159 @@ def test_a_gap_of_2_62_slots_is_answered_in_its_slot_and_the_plant_recovers(name
     assert_recovered(f, name, "sa_aoi+sa_lqr")
     assert f.rep["diverged"] is False and svc.state("p")["diverged"] is False
     assert step_errors(svc) == {}
+
+
+# --------------------------------------------------------------------------- the disk fails
+
+
+def _counter(svc, name: str, **labels) -> float:
+    """One sample of the service's metrics (0 when it has not been counted)."""
+    want = name + "{" + ",".join(f'{k}="{v}"' for k, v in labels.items()) + "}"
+    for line in generate_latest(svc.metrics.registry).decode().splitlines():
+        if line.rsplit(" ", 1)[0] == want:
+            return float(line.rsplit(" ", 1)[1])
+    return 0.0
+
+
+def _stepper(client, plant="default", seed=0):
+    """Steps ``plant`` over HTTP through the next slot (CSI only): asserts every one is
+    answered; returns the slot stepped."""
+    from service_helpers import csi_rows
+
+    rng, slot = np.random.default_rng(seed), [-1]
+
+    def step():
+        slot[0] += 1
+        r = client.post(f"/v1/plants/{plant}/step",
+                        json={"slot": slot[0], "csi": csi_rows(rng, 10, 5)})
+        assert r.status_code == 200, r.text
+        return slot[0]
+    return step
+
+
+def _saved_slot(path):
+    return json.loads(path.read_text())["state"]["slot"]
+
+
+def _until(cond, timeout_s, what):
+    """A bound for liveness only, far beyond the time it takes."""
+    import time
+
+    end = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f"not within {timeout_s:.0f} s: {what}")
+        time.sleep(0.02)
+
+
+def test_state_dir_gone_mid_run_the_plants_step_on_and_writes_resume(tmp_path, caplog):
+    """The state directory turned into a file under a running service: every slot is still
+    answered, the failed writes are counted and logged once for the run of failures; a
+    plant created meanwhile gets its file, and the stepping one a current one, once the
+    directory can be made again."""
+    from fastapi.testclient import TestClient
+    from service_helpers import make_app
+
+    d = tmp_path / "state"
+    with TestClient(make_app(policy="round_robin+lqr", state={"dir": str(d), "every": 2})) as c:
+        svc, step = c.app.state.svc, _stepper(c)
+        store = svc.store
+        for _ in range(10):
+            s = step()
+        assert store.flush() and _saved_slot(d / "default.json") == s == 9
+        d.rename(tmp_path / "moved")
+        d.write_text("a file where the state directory was")
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="service.persistence"):
+            for _ in range(20):
+                step()
+            assert c.put("/v1/plants/idle", json={"policy": "round_robin+lqr"}).status_code == 200
+            assert store.flush()
+            failed = _counter(svc, "wncs_state_writes_total", result="error")
+            assert failed >= 11  # 10 snapshots of default and the new plant's, at least
+            errors = [r for r in caplog.records if r.levelname == "ERROR"]
+            assert len(errors) == 1 and "cannot write state" in errors[0].getMessage(), errors
+            d.unlink()  # the disk comes back (the directory is made again)
+            for _ in range(2):
+                s = step()
+            assert store.flush()
+            assert _saved_slot(d / "default.json") == s == 31
+            # the plant that only failed is written too, without a step of its own
+            _until(lambda: (d / "idle.json").exists(), 30, "the failed snapshot tried again")
+        back = [r for r in caplog.records if "succeed again" in r.getMessage()]
+        assert len(back) == 1, [r.getMessage() for r in caplog.records]
+        assert [r.levelname for r in caplog.records].count("ERROR") == 1
+        assert _counter(svc, "wncs_state_writes_total", result="error") == failed
+        assert not list(d.glob(".*.tmp"))
+
+
+def test_a_full_disk_leaves_no_temporary_file_and_the_plants_step_on(tmp_path, monkeypatch):
+    """ENOSPC at the fsync: the write fails, the temporary file is removed; the writer goes
+    on (a snapshot that is no JSON does not stop it either)."""
+    import errno
+    import os
+
+    from service import persistence
+    from service.persistence import StateStore, atomic_write
+
+    real_fsync = os.fsync
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(persistence.os, "fsync", full)
+    with pytest.raises(OSError):
+        atomic_write(tmp_path / "p.json", b"{}")
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.setattr(persistence.os, "fsync", real_fsync)
+
+    class Ctl:
+        def __init__(self, id, snap):
+            self.id, self.snap = id, snap
+
+        def snapshot(self):
+            return self.snap
+
+    store = StateStore(tmp_path / "s", every=1)
+    store.save(Ctl("bad", {"plant": "bad", "state": {}, "x": object()}))  # not JSON
+    store.save(Ctl("good", {"plant": "good", "state": {"slot": 3}}))
+    assert store.flush() and store._thread.is_alive()
+    assert _saved_slot(tmp_path / "s" / "good.json") == 3
+    assert not (tmp_path / "s" / "bad.json").exists()
+    store.close()
+
+
+def test_a_hung_disk_costs_the_slots_one_wait_and_holds_one_snapshot_a_plant(monkeypatch,
+                                                                            tmp_path):
+    """A write that does not return: the step after the next snapshot waits WAIT_S once
+    (counted ``late``), then the slots go on without waiting; the writer holds the newest
+    snapshot of each plant (the older ones counted ``superseded``), not a queue; when the
+    disk returns the newest state is written."""
+    import threading
+
+    from fastapi.testclient import TestClient
+    from service_helpers import make_app
+
+    from service import persistence
+
+    release, real = threading.Event(), persistence.atomic_write
+
+    def hung(path, data):
+        release.wait()
+        real(path, data)
+
+    d = tmp_path / "state"
+    with TestClient(make_app(policy="round_robin+lqr", state={"dir": str(d), "every": 1})) as c:
+        svc, step = c.app.state.svc, _stepper(c)
+        step()
+        assert svc.store.flush()
+        monkeypatch.setattr(persistence, "WAIT_S", 0.2)
+        monkeypatch.setattr(persistence, "atomic_write", hung)
+        for _ in range(40):
+            s = step()
+        assert _counter(svc, "wncs_state_writes_total", result="late") == 1
+        assert len(svc.store._todo) <= 1  # the plant's newest snapshot, no queue
+        assert _counter(svc, "wncs_state_writes_total", result="superseded") >= 30
+        release.set()
+        assert svc.store.flush(30)
+        assert _saved_slot(d / "default.json") == s
