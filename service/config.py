@@ -49,6 +49,13 @@ class ZenohSettings(BaseModel):
     )
     config: Path | None = Field(None, description="A zenoh JSON5 config file applied first.")
     queue_size: int = Field(10_000, ge=1, description="Messages waiting for the slot task.")
+    plant_queue_size: int = Field(
+        1_000, ge=1, description="Messages of one plant waiting for the slot task (a flood "
+        "of one plant's keys cannot crowd out the other plants')."
+    )
+    queue_bytes: int = Field(
+        64 * 1024 * 1024, ge=1, description="Bytes of the messages waiting for the slot task."
+    )
     # security (service.zenoh_security turns these into zenoh's own settings and checks them)
     users: Path | None = Field(
         None, description="zenoh user/password authentication: a file of the peers allowed "

@@ -121,7 +121,15 @@ class ZenohFront:
         self._inbox: collections.deque = collections.deque()
         self._lock = threading.Lock()
         self._armed = False
-        self._overflow: list[str] = []  # plants of messages refused for a full queue
+        # per plant under _lock: messages in the inbox, and those refused since the last
+        # drain (a full queue, the plant's share full, or over the body limit)
+        self._queued: dict[str, int] = {}
+        self._queued_bytes = 0
+        self._overflow: dict[str, int] = {}
+        self._oversize: dict[str, int] = {}
+        # a message is at most what HTTP takes as a body (the same /step bodies)
+        self._max_bytes = (math.inf if services is None
+                           else services.settings.security.max_body_bytes)
         self._wake: asyncio.Event | None = None
         self._loop = None
         self._events = None  # the transport events listener (zenoh_sessions metric)
@@ -197,12 +205,25 @@ class ZenohFront:
                          time.perf_counter_ns()))
 
     def _hand_over(self, item):
+        """Queue a message for the slot task. Bounded: at most ``queue_size`` messages and
+        ``queue_bytes`` bytes in all, ``plant_queue_size`` of one plant (a flood of one
+        plant's keys cannot crowd out the others'); a payload over the HTTP body limit is
+        not queued (malformed). The refused are counted per plant by the slot task."""
+        key, n_bytes = item[1], len(item[2])
+        parts = key.split("/", 2)
+        plant = parts[1] if len(parts) > 1 else "?"
+        z = self.settings
         with self._lock:
-            if len(self._inbox) >= self.settings.queue_size:
-                key = item[1]
-                self._overflow.append(key.split("/")[1] if "/" in key else "?")
+            queued = self._queued.get(plant, 0)
+            if n_bytes > self._max_bytes:
+                _tally(self._oversize, plant)
+            elif (len(self._inbox) >= z.queue_size or queued >= z.plant_queue_size
+                    or self._queued_bytes + n_bytes > z.queue_bytes):
+                _tally(self._overflow, plant)
             else:
                 self._inbox.append(item)
+                self._queued[plant] = queued + 1
+                self._queued_bytes += n_bytes
             if self._armed:
                 return
             self._armed = True
@@ -219,10 +240,15 @@ class ZenohFront:
             with self._lock:
                 items = list(self._inbox)
                 self._inbox.clear()
-                overflow, self._overflow = self._overflow, []
+                self._queued.clear()
+                self._queued_bytes = 0
+                overflow, self._overflow = self._overflow, {}
+                oversize, self._oversize = self._oversize, {}
                 self._armed = False
-            for plant in overflow:
-                self._drop(plant, "overflow")
+            for plant, n in overflow.items():
+                self._drop(plant, "overflow", n)
+            for plant, n in oversize.items():
+                self._drop(plant, "malformed", n)
             self._drain(items)
 
     def _drain(self, items) -> None:
@@ -440,6 +466,17 @@ class ZenohFront:
     def _reply_err(query, status, detail):
         query.reply_err(json.dumps({"status": status, "detail": detail}).encode(),
                         encoding=_ENC_JSON)
+
+
+_TALLIED = 1024  # plant names counted apart between two drains; the rest count as '?'
+
+
+def _tally(counts: dict, plant: str) -> None:
+    """Count one refused message of ``plant`` (a flood of made-up plant names adds no
+    more than _TALLIED keys)."""
+    if plant not in counts and len(counts) >= _TALLIED:
+        plant = "?"
+    counts[plant] = counts.get(plant, 0) + 1
 
 
 def _request(payload: bytes, binary: bool) -> StepBody:

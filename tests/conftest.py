@@ -32,3 +32,12 @@ def small_scenario():
 def random_spd(rng, n, scale=1.0):
     X = rng.standard_normal((n, n))
     return scale * (X @ X.T / n + np.eye(n))
+
+
+@pytest.fixture
+def front():
+    """(TestClient, zenoh session) of an app with the zenoh front (service_helpers.zenoh_front)."""
+    from service_helpers import zenoh_front
+
+    with zenoh_front() as pair:
+        yield pair

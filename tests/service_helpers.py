@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 
 from service.app import create_app
 from service.config import PACKAGE_ROOT, Settings, get_settings
-from sim.service_proc import free_port  # noqa: F401 - shared with the service tests
+from sim.service_proc import free_port
 
 ROOT = PACKAGE_ROOT
 
@@ -122,3 +124,36 @@ def comparable(body: bytes) -> dict:
     rep.pop("timing_us")
     rep.pop("deadline_met")
     return rep
+
+
+def wait_connected(session, timeout=10.0):
+    """Until the service's queryable answers ``session`` (the two sessions have met)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if list(session.get("wncs/ghost/step", payload=b"{}", timeout=1.0)):
+            return
+        time.sleep(0.05)
+    raise RuntimeError("zenoh sessions did not connect")
+
+
+@contextlib.contextmanager
+def zenoh_front(policy="aoi_greedy+lqr", zenoh=None, **overrides):
+    """(TestClient, zenoh peer session): an app with the zenoh front listening on a free
+    loopback port (``zenoh``: more of its settings), and a session connected to it. The
+    tests' ``front`` fixture (conftest) is this with the defaults."""
+    import zenoh as z
+    from fastapi.testclient import TestClient
+
+    from sim.transports import zenoh_config
+
+    port = free_port()
+    app = make_app(policy=policy, zenoh={"enabled": True,
+                                         "listen": [f"tcp/127.0.0.1:{port}"], **(zenoh or {})},
+                   **overrides)
+    with TestClient(app) as client:
+        session = z.open(zenoh_config(f"tcp/127.0.0.1:{port}", mode="peer"))
+        try:
+            wait_connected(session)
+            yield client, session
+        finally:
+            session.close()

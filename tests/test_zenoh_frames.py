@@ -14,10 +14,9 @@ import numpy as np
 import pytest
 import yaml
 import zenoh
-from fastapi.testclient import TestClient
 from hypothesis import given
 from hypothesis import strategies as st
-from service_helpers import ROOT, csi_rows, free_port, make_app, outcome
+from service_helpers import ROOT, csi_rows, outcome
 
 from service import zenoh_front
 from service.zenoh_frames import (
@@ -31,7 +30,6 @@ from service.zenoh_frames import (
     encode_uplink,
     uplink_json,
 )
-from sim.transports import zenoh_config
 
 D, L, M, N = 10, 5, 5, 5
 DOC = yaml.safe_load((ROOT / "openapi" / "asyncapi.yaml").read_text())
@@ -287,24 +285,6 @@ def test_any_bytes_decode_or_raise_frame_error(buf):
 
 
 # --------------------------------------------------------------------------- the front, live
-@pytest.fixture
-def front():
-    port = free_port()
-    app = make_app(policy="aoi_greedy+lqr",
-                   zenoh={"enabled": True, "listen": [f"tcp/127.0.0.1:{port}"]})
-    with TestClient(app) as client:
-        session = zenoh.open(zenoh_config(f"tcp/127.0.0.1:{port}", mode="peer"))
-        try:
-            deadline = time.monotonic() + 10.0
-            while not list(session.get("wncs/ghost/step", payload=b"{}", timeout=1.0)):
-                if time.monotonic() > deadline:
-                    raise RuntimeError("zenoh sessions did not connect")
-                time.sleep(0.05)
-            yield client, session
-        finally:
-            session.close()
-
-
 class Heard:
     """Everything the service publishes on ``wncs/**``: (key, encoding, payload)."""
 

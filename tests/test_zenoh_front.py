@@ -3,43 +3,15 @@
 from __future__ import annotations
 
 import asyncio
+import collections
 import json
 import queue
 import time
 
 import numpy as np
-import pytest
-import zenoh
-from fastapi.testclient import TestClient
-from service_helpers import comparable, csi_rows, free_port, make_app, outcome
-
-from sim.transports import zenoh_config
+from service_helpers import comparable, csi_rows, outcome
 
 D, L, M, N = 10, 5, 5, 5
-
-
-@pytest.fixture
-def front():
-    port = free_port()
-    app = make_app(policy="aoi_greedy+lqr",
-                   zenoh={"enabled": True, "listen": [f"tcp/127.0.0.1:{port}"]})
-    with TestClient(app) as client:
-        session = zenoh.open(zenoh_config(f"tcp/127.0.0.1:{port}", mode="peer"))
-        try:
-            _wait_connected(session)
-            yield client, session
-        finally:
-            session.close()
-
-
-def _wait_connected(session, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        replies = list(session.get("wncs/ghost/step", payload=b"{}", timeout=1.0))
-        if replies:
-            return
-        time.sleep(0.05)
-    raise RuntimeError("zenoh sessions did not connect")
 
 
 def _query(session, plant, body: bytes):
@@ -192,7 +164,55 @@ def test_callbacks_only_enqueue_and_wake_the_slot_task_once_per_batch():
         front._hand_over(("sample", f"wncs/p/sensor/{m}", b"{}", None, 0))
     assert Loop.calls == 1
     assert [item[1] for item in front._inbox] == [f"wncs/p/sensor/{m}" for m in range(3)]
-    assert front._overflow == ["p"]
+    assert front._overflow == {"p": 1}
+
+
+def test_the_inbox_is_bounded_per_plant_in_messages_and_bytes():
+    """A flood of one plant's keys fills its share of the inbox, not the inbox: another
+    plant's messages are still queued; a flood of made-up plant names, or of payloads over
+    the body limit, adds bounded counts; the drain takes the counts and frees the shares."""
+    import types
+
+    from service.config import ZenohSettings
+    from service.zenoh_front import _TALLIED, ZenohFront
+
+    class Loop:
+        def call_soon_threadsafe(self, fn, *args):
+            pass
+
+    svc = types.SimpleNamespace(settings=types.SimpleNamespace(
+        security=types.SimpleNamespace(max_body_bytes=1024)))
+    front = ZenohFront(ZenohSettings(enabled=True, queue_size=500, plant_queue_size=100,
+                                     queue_bytes=20_000), services=svc)
+    front._loop, front._wake = Loop(), asyncio.Event()
+    for k in range(100_000):
+        front._hand_over(("sample", f"wncs/flood/sensor/{k % 5}", b"x" * 10, None, 0))
+    front._hand_over(("sample", "wncs/other/csi", b"{}", None, 0))
+    front._hand_over(("query", "wncs/other/step", b"{}", None, 0))
+    assert [i[1] for i in front._inbox].count("wncs/other/csi") == 1
+    assert len(front._inbox) == 102 and front._overflow == {"flood": 100_000 - 100}
+    for k in range(10_000):  # made-up plants: one message each fits, their counts stay few
+        front._hand_over(("sample", f"wncs/made-up-{k}/csi", b"y" * 50, None, 0))
+    assert len(front._inbox) <= 500 and front._queued_bytes <= 20_000
+    assert len(front._overflow) <= _TALLIED + 1 and "?" in front._overflow
+    front._hand_over(("sample", "wncs/other/uplink", b"z" * 1025, None, 0))  # over the limit
+    assert front._oversize == {"other": 1}
+    # the drain: every refusal counted once, by plant and reason, the shares free again
+    accepted, dropped = len(front._inbox), []
+    front._drop = lambda plant, reason, n=1: dropped.append((plant, reason, n))
+    front._drain = lambda items: None
+    front._wake.set()
+    task_loop = asyncio.new_event_loop()
+    try:
+        task = task_loop.create_task(front._slot_task())
+        task_loop.run_until_complete(asyncio.sleep(0.05))
+        task.cancel()
+    finally:
+        task_loop.close()
+    assert ("flood", "overflow", 100_000 - 100) in dropped and ("other", "malformed", 1) in dropped
+    assert sum(n for _, _, n in dropped) == 100_000 + 2 + 10_000 + 1 - accepted
+    assert front._inbox == collections.deque() and front._queued == {}
+    assert front._queued_bytes == 0 and front._overflow == {} and front._oversize == {}
 
 
 def test_command_payload_is_what_json_writes():
@@ -292,3 +312,133 @@ def test_a_deleted_plant_is_unknown_to_the_zenoh_front(front):
     session.put("wncs/temp/csi", json.dumps({"slot": 7, "csi": csi_rows(rng, D, L)}))
     assert schedules.get(timeout=5)["slot"] == 7
     sub.undeclare()
+
+
+def test_a_flood_of_one_plants_keys_costs_the_other_plants_nothing():
+    """Thousands of malformed, late, duplicate and oversized messages on one plant's csi,
+    sensor, ack and uplink keys, from a session of their own, beside two plants stepping
+    over zenoh in lock-step. In bursts that fit the plant's share of the inbox every junk
+    message is counted by its reason and every valid slot of the flooded plant is
+    answered; flooded beyond its share, the other plant still answers every slot, the
+    flood is counted as overflow of the flooded plant alone, the inbox stays within its
+    bounds, and the flooded plant steps again once the flood ends."""
+    import threading
+
+    import zenoh
+    from service_helpers import zenoh_front
+
+    from sim.transports import zenoh_config
+
+    share, limit = 200, 4096
+    with zenoh_front(zenoh={"plant_queue_size": share},
+                     security={"max_body_bytes": limit}) as (client, session):
+        assert client.put("/v1/plants/calm", json={"policy": "aoi_greedy+lqr"}).status_code == 200
+        svc = client.app.state.svc
+        front = svc.zenoh
+        heard: queue.Queue = queue.Queue()
+        sub = session.declare_subscriber(
+            "wncs/*/schedule", lambda smp: heard.put(
+                (str(smp.key_expr).split("/")[1], json.loads(smp.payload.to_bytes())["slot"])))
+        attacker = zenoh.open(zenoh_config(svc.settings.zenoh.listen[0], mode="peer"))
+        time.sleep(0.3)  # the subscription and the attacker reach the service
+        rng = np.random.default_rng(7)
+        slot = {"default": -1, "calm": -1}
+
+        def send(plant):
+            slot[plant] += 1
+            session.put(f"wncs/{plant}/csi",
+                        json.dumps({"slot": slot[plant], "csi": csi_rows(rng, D, L, -8, 0)}))
+
+        def answered(plants, timeout=10.0):
+            """Wait for each plant's schedule of its last slot sent (a liveness bound)."""
+            want, got = {p: slot[p] for p in plants}, set()
+            end = time.monotonic() + timeout
+            while len(got) < len(want) and time.monotonic() < end:
+                try:
+                    p, s = heard.get(timeout=max(0.01, end - time.monotonic()))
+                except queue.Empty:
+                    break
+                if want.get(p) == s:
+                    got.add(p)
+            return got
+
+        def dropped(plant):
+            text = client.get("/metrics").text
+            return {r: _metric(text, f'wncs_zenoh_dropped_total{{plant="{plant}",'
+                                     f'reason="{r}"}}')
+                    for r in ("malformed", "late", "duplicate", "unscheduled", "overflow")}
+
+        for _ in range(3):
+            send("default"), send("calm")
+            assert answered(["default", "calm"]) == {"default", "calm"}
+        csi = csi_rows(rng, D, L, -8, 0)
+        junk = [  # (key, payload, reason), whatever the open slot is by then
+            ("wncs/default/csi", b"not json", "malformed"),
+            ("wncs/default/csi", json.dumps({"slot": 0, "csi": csi}).encode(), "late"),
+            ("wncs/default/csi", json.dumps({"slot": 1, "csi": [[1e-7]]}).encode(), "late"),
+            ("wncs/default/sensor/0", json.dumps({"slot": 0, "value": 1.0}).encode(), "late"),
+            ("wncs/default/sensor/99", b'{"slot": 1, "value": NaN}', "malformed"),
+            ("wncs/default/ack/x", b"{}", "malformed"),
+            ("wncs/default/ack/1/extra", b'{"slot": 1}', "malformed"),
+            ("wncs/default/uplink", b"\x00\x01\x02", "malformed"),
+            ("wncs/default/uplink", json.dumps({"slot": 1, "csi": csi}).encode(), "late"),
+            ("wncs/default/uplink", b"{" + b" " * limit + b"}", "malformed"),  # over the limit
+        ]
+        # bursts within the share: each message counted by its reason, every slot answered
+        base, want = dropped("default"), {}
+        for _ in range(10):
+            for k in range(150):
+                key, payload, reason = junk[k % len(junk)]
+                attacker.put(key, payload)
+                want[reason] = want.get(reason, 0) + 1
+            total = {r: base[r] + want.get(r, 0) for r in base}
+            end = time.monotonic() + 30
+            while dropped("default") != total and time.monotonic() < end:
+                time.sleep(0.05)
+            assert dropped("default") == total, (dropped("default"), total)
+            send("default"), send("calm")
+            assert answered(["default", "calm"]) == {"default", "calm"}
+        # a flood beyond the share, sent as fast as the attacker can
+        done, peak = threading.Event(), [0, 0]
+
+        def flood():
+            for k in range(20_000):
+                key, payload, _ = junk[k % len(junk)]
+                attacker.put(key, payload)
+            done.set()
+
+        flooder = threading.Thread(target=flood)
+        flooder.start()
+        calm_slots = 0
+        while not done.is_set() or calm_slots < 10:
+            peak[0] = max(peak[0], len(front._inbox))
+            peak[1] = max(peak[1], front._queued.get("default", 0))
+            send("default"), send("calm")
+            got = answered(["calm"])
+            assert got == {"calm"}, f"calm lost slot {slot['calm']} to the flood"
+            calm_slots += 1
+        flooder.join()
+        assert peak[0] <= svc.settings.zenoh.queue_size and peak[1] <= share, peak
+        end = time.monotonic() + 30  # the flood drained (a liveness bound)
+        while front._inbox and time.monotonic() < end:
+            time.sleep(0.05)
+        calm_drops, after = dropped("calm"), dropped("default")
+        assert all(v == 0 for v in calm_drops.values()), calm_drops
+        assert after["overflow"] > 0, after
+        for _ in range(5):  # the flood is over: the flooded plant steps every slot again
+            send("default")
+            assert answered(["default"]) == {"default"}
+        state = client.get("/v1/plants/default/state").json()
+        assert state["slot"] == slot["default"] and _finite(state)
+        sub.undeclare()
+        attacker.close()
+
+
+def _finite(obj) -> bool:
+    if isinstance(obj, float):
+        return np.isfinite(obj)
+    if isinstance(obj, dict):
+        return all(_finite(v) for v in obj.values())
+    if isinstance(obj, list):
+        return all(_finite(v) for v in obj)
+    return True
