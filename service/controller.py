@@ -920,8 +920,10 @@ class Plants:
         if need:
             pending = self.calibrator.submit(
                 functools.partial(self._designed, sc, config.policy, stand_in is not None,
-                                  fb_name, rates, sorted(need)))
+                                  fb_name, rates, sorted(need)), scenario=sc.content_hash())
             status = "estimating"
+            if pending.done() and pending.exception() is not None:  # the queue is full
+                status = f"failed: {pending.exception()}"
         elif stored and all(s in stored for s in (rates_scheduler(config.policy), fb_rates)
                             if s is not None):
             status = "stored"
@@ -959,6 +961,9 @@ class Plants:
 
     def put(self, plant_id: str, config: PlantConfig, model_path: Path | None = None):
         ctl = self.build(plant_id, config, model_path)
+        old = self.plants.get(plant_id)
+        if old is not None and old.pending is not None:
+            old.pending.cancel()  # a replaced plant's estimation gives up its turn
         self.plants[plant_id] = ctl
         return ctl
 
@@ -968,5 +973,7 @@ class Plants:
             ctl = self.plants.pop(plant_id)
         except KeyError:
             raise PlantNotFoundError(plant_id) from None
+        if ctl.pending is not None:
+            ctl.pending.cancel()  # its estimation gives up its turn
         self.metrics.forget(plant_id)
         return ctl

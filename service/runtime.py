@@ -168,6 +168,11 @@ def _pool() -> ProcessPoolExecutor | None:
         return _POOL
 
 
+class CalibrationBusyError(RuntimeError):
+    """The loss-rate queue holds as many scenarios as it takes; the plant's stand-ins answer
+    (its ``loss_rates`` says so) until it is created again."""
+
+
 class Calibrator:
     """Loss rates the service estimates itself, for scenarios with none stored, and the
     policies designed with them.
@@ -181,20 +186,29 @@ class Calibrator:
     started it runs on that thread in small steps with a pause between them, so that a
     slot waits for the interpreter lock at most one step. Each (scenario, scheduler) is
     estimated once per process.
+
+    However many plants clients create, this is one child process and one job at a time,
+    and at most ``max_waiting`` scenarios wait for their turn (the jobs of a scenario that
+    already waits join it: its rates are estimated once, its plants' designs after).
+    A job for one more scenario is refused at once (:class:`CalibrationBusyError`), and a
+    job whose plant was replaced or deleted before its turn is cancelled (its future).
     """
 
     GROUP = 5  # episodes per step on the thread
     PAUSE_S = 5e-5  # between steps: the lock goes to whichever thread waits for it
+    MAX_WAITING = 8  # scenarios waiting for their loss rates, beside the one being estimated
 
     def __init__(self, seed: int = calibration.SEED, episodes: int = calibration.EPISODES,
-                 on_done=None, processes: bool = True):
+                 on_done=None, processes: bool = True, max_waiting: int = MAX_WAITING):
         self.seed = seed
         self.episodes = episodes
-        self.on_done = on_done  # callback(result: "ok" | "failed", seconds)
+        self.on_done = on_done  # callback(result: "ok" | "failed" | "refused", seconds)
         self.processes = processes
+        self.max_waiting = max_waiting
         self._rates: dict[tuple[str, str], list] = {}
         self._lock = threading.Lock()
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._waiting: dict[str, set[Future]] = {}  # under _lock: queued jobs by scenario
         self._thread: threading.Thread | None = None
 
     def known(self, scenario: Scenario) -> dict:
@@ -237,20 +251,53 @@ class Calibrator:
                             "this process from now on", e)
         return here()
 
-    def submit(self, fn) -> Future:
-        """Run ``fn()`` on the worker thread; its result or exception in the future."""
-        fut: Future = Future()
-        self._jobs.put((fn, fut))
+    def waiting(self) -> int:
+        """Scenarios whose jobs wait for their turn."""
         with self._lock:
+            return len(self._waiting)
+
+    def submit(self, fn, scenario: str | None = None) -> Future:
+        """Run ``fn()`` on the worker thread; its result or exception in the future.
+        ``scenario`` (its content hash) counts the job against :attr:`max_waiting`: a job
+        of one scenario more than that is refused (the future fails with
+        :class:`CalibrationBusyError`), unless its scenario already waits."""
+        fut: Future = Future()
+        with self._lock:
+            if scenario is not None:
+                if scenario not in self._waiting and len(self._waiting) >= self.max_waiting:
+                    fut.set_exception(CalibrationBusyError(
+                        f"{len(self._waiting)} scenarios already wait for their loss rates "
+                        "(the most this service queues); create the plant again later"))
+                    refused = True
+                else:
+                    self._waiting.setdefault(scenario, set()).add(fut)
+                    fut.add_done_callback(lambda f: self._left(scenario, f))  # cancelled
+                    refused = False
+                if refused:
+                    if self.on_done is not None:
+                        self.on_done("refused", 0.0)
+                    return fut
+            self._jobs.put((fn, fut, scenario))
             if self._thread is None:
                 self._thread = threading.Thread(target=self._work, name="loss-rates",
                                                 daemon=True)
                 self._thread.start()
         return fut
 
+    def _left(self, scenario: str, fut: Future) -> None:
+        """``fut`` no longer waits (its turn came, or it was cancelled)."""
+        with self._lock:
+            futs = self._waiting.get(scenario)
+            if futs is not None:
+                futs.discard(fut)
+                if not futs:
+                    del self._waiting[scenario]
+
     def _work(self) -> None:
         while True:
-            fn, fut = self._jobs.get()
+            fn, fut, scenario = self._jobs.get()
+            if scenario is not None:
+                self._left(scenario, fut)
             if not fut.set_running_or_notify_cancel():
                 continue
             t0 = time.perf_counter()

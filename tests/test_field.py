@@ -518,3 +518,87 @@ def test_a_hung_disk_costs_the_slots_one_wait_and_holds_one_snapshot_a_plant(mon
         release.set()
         assert svc.store.flush(30)
         assert _saved_slot(d / "default.json") == s
+
+
+# ------------------------------------------------------------- the loss-rate estimator busy
+
+
+def _child_pids() -> set[int]:
+    import os
+    from pathlib import Path
+
+    me, out = os.getpid(), set()
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            if ppid == me:
+                out.add(int(d.name))
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+@pytest.mark.parametrize("n", [100, pytest.param(1000, marks=pytest.mark.slow)])
+def test_many_new_scenarios_queue_a_bounded_few_estimations_and_every_plant_answers(n):
+    """A client creates n plants (1,000 in the slow run), each of its own inline scenario,
+    while the estimator
+    is busy: at most ``max_waiting`` scenarios wait, the rest are refused at once and say so
+    (``loss_rates: failed: …``), no more than one child process is started, and every
+    plant answers its slots with its stand-in meanwhile. A replaced or deleted plant gives
+    its turn up; the waiting ones are estimated when the estimator is free, and a refused
+    plant created again then gets its rates too."""
+    import threading
+
+    from wncs import scenario as scn
+
+    base = scn.generate(3, 3, 2, 3, seed=11, bad_bias=1.5).to_dict()
+    svc = InprocService()
+    cal = svc.plants.calibrator
+    before = _child_pids()
+    gate = threading.Event()
+    busy = cal.submit(gate.wait)  # the estimator is busy with someone else's job
+
+    def spec(k):  # the seed is part of the content: every k is a scenario of its own
+        return {"scenario": {**base, "seed": 1000 + k}, "policy": "sa_aoi+sa_lqr"}
+
+    rng = np.random.default_rng(3)
+    csi = lambda: (10.0 ** rng.integers(-8, 0, size=(5, 3))).tolist()  # noqa: E731
+    summaries = {}
+    for k in range(n):
+        summaries[k] = svc.create(f"p{k}", spec(k))
+        assert cal.waiting() <= cal.max_waiting
+    waiting = [k for k, s in summaries.items() if s["loss_rates"] == "estimating"]
+    refused = [k for k, s in summaries.items() if s["loss_rates"].startswith("failed: ")]
+    assert waiting == list(range(cal.max_waiting)) and len(refused) == n - cal.max_waiting
+    assert "already wait for their loss rates" in summaries[refused[0]]["loss_rates"]
+    assert all(summaries[k]["fallback"] and summaries[k]["fallback_reason"] ==
+               "loss rates not ready" for k in refused)
+    for k in range(n):  # every plant answers, with its stand-in, and says so
+        rep = svc.step(f"p{k}", {"slot": 0, "csi": csi()})
+        assert rep["fallback"] is True and rep["policy"] != "sa_aoi+sa_lqr", rep
+        assert _finite(rep)
+    assert _counter(svc, "wncs_loss_rate_estimates_total", result="refused") == len(refused)
+    # a replaced and a deleted plant give up their turn: two more scenarios may wait
+    svc.create("p0", {"scenario": "L5-N5-M5", "policy": "round_robin+lqr"})
+    svc.plants.delete("p1")
+    assert cal.waiting() == cal.max_waiting - 2
+    for k in refused[:2]:
+        assert svc.create(f"p{k}", spec(k))["loss_rates"] == "estimating"
+    assert svc.create(f"p{refused[2]}", spec(refused[2]))["loss_rates"].startswith("failed: ")
+    gate.set()
+    busy.result(timeout=10)
+    ready = [*waiting[2:], *refused[:2]]
+    for k in ready:  # a liveness bound: each is a small scenario
+        assert svc.wait_ready(f"p{k}", timeout=120), k
+        rep = svc.step(f"p{k}", {"slot": 1, "csi": csi()})
+        assert rep["policy"] == "sa_aoi+sa_lqr" and rep["fallback"] is False, rep
+    assert cal.waiting() == 0
+    # one estimation process however many scenarios (multiprocessing may add its
+    # resource tracker); none of the refused ones started anything
+    assert len(_child_pids() - before) <= 2, _child_pids() - before
+    k = refused[3]  # refused earlier; created again now that the queue is free
+    assert svc.create(f"p{k}", spec(k))["loss_rates"] == "estimating"
+    assert svc.wait_ready(f"p{k}", timeout=120)
+    assert svc.plants.get(f"p{k}").summary()["loss_rates"] == "estimated"
