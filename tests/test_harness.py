@@ -286,21 +286,48 @@ def test_summary_percentiles(sc, inproc_runs):
     assert rep["missed_slots"] == 0 and rep["J_true"] > 0
 
 
-def test_restart_mid_run_restores_state():
-    # paced at the 10 ms slot: the service's background state writer keeps up in real time
-    p = _cli("run", "--spawn", str(free_port()), "--policy", POLICY, "--slots", "60",
-             "--slot-ms", "10", "--state-every", "10", "--restart-at", "35", "--json",
-             timeout=120)
-    assert p.returncode == 0, p.stderr
-    rep = json.loads(p.stdout)
-    assert len(rep["events"]) == 1
-    # state was written every 10 slots: the restart lands on slot 29 or later
-    restored = int(rep["events"][0].split("restored plant0 at slot ")[1].split()[0])
-    assert 29 <= restored <= 34
-    assert rep["missed_slots"] <= 1 and rep["fallbacks"] == 0
-    # counters read before the kill and from the new process: the step that carried packets
-    # the restored plant did not schedule (restored before slot 34) is refused, at most once
-    assert rep["dropped_note"] is None and rep["dropped"] <= 1
+def test_restart_mid_run_restores_state(sc, tmp_path):
+    """``kill -9`` of the service before slot 35 and a restart from its state directory
+    (written every S stepped slots), as ``sim run --spawn --restart-at`` does: the plant
+    resumes at the slot of its state file, which is at most S answered slots behind the
+    kill whatever the machine's speed (the step after a snapshot waits until it is
+    durable), and the run goes on with at most the one refusal the gap asks for."""
+    S, KILL = 10, 35
+    state = tmp_path / "state"
+    on_disk = {}
+
+    class Recorded(ServiceProcess):
+        """Reads the state file between the kill and the restart."""
+
+        def restart(self, kill=True):
+            self.stop(kill=kill)
+            on_disk["slot"] = json.loads((state / "plant0.json").read_text())["state"]["slot"]
+            self.start()
+
+    with Recorded(free_port(), ["--state-dir", str(state), "--state-every", str(S)]) as svc:
+        tr = HttpTransport(svc.url)
+        h = Harness(sc, tr, n_plants=1, seed=0, slot_ms=10.0, pacing=True)
+        h.service, h.restart_at = svc, KILL
+        tr.create("plant0", {"scenario": sc.name, "policy": POLICY, "seed": 0, "slot_ms": 10.0})
+        runs = h.run(60)
+        after = tr.state("plant0")
+        tr.close()
+    assert len(h.events) == 1
+    restored = int(h.events[0].split("restored plant0 at slot ")[1].split()[0])
+    assert restored == on_disk["slot"]  # the new process starts from the file
+    errors = dict(runs[0].errors)
+    answered = [s for s in range(KILL) if s not in errors]
+    # at most S slots lost: no more than S answered slots after the one on disk, and the
+    # file is of a slot that was sent (a step times out on the client, not in the service)
+    assert restored <= KILL - 1 and sum(1 for s in answered if s > restored) <= S, (
+        restored, answered[-12:])
+    # after the restart: the slots step on; a refusal only for the first slot, whose
+    # packets are of a slot the restored plant did not schedule (a gap since restored)
+    refused = {s: m for s, m in errors.items() if " HTTP 4" in m}
+    assert not any(" HTTP 5" in m for m in errors.values()), errors
+    assert set(refused) <= ({KILL} if restored < KILL - 1 else set()), refused
+    assert after["slot"] == 59 and runs[0].fallbacks == 0
+    assert h.dropped_note is None and sum(h.dropped.values()) == len(refused)
 
 
 # --------------------------------------------------------------------------- load generator
