@@ -172,7 +172,8 @@ def _wait(cond, timeout_s, what):
 
 
 @pytest.mark.parametrize("how", [
-    "SIGTERM to the soak", "SIGTERM to every soak process (pkill -f)", "SIGINT to its group",
+    "SIGTERM to the soak", "SIGTERM to every soak process (pkill -f)",
+    pytest.param("SIGINT to its group", marks=pytest.mark.slow),
     pytest.param("SIGKILL to the soak", marks=pytest.mark.slow)])
 def test_killed_soak_leaves_no_service_or_worker_behind(tmp_path, how):
     """``python -m sim soak`` killed mid-run: the service it started and its load workers
