@@ -1,6 +1,8 @@
 """``python -m service``: serve HTTP (uvicorn or granian) and, when enabled, zenoh.
 
 Flags override the ``WNCS_*`` environment variables (see :mod:`service.config`).
+``python -m service router [zenoh flags]`` runs a zenoh router instead, and
+``--workers N`` N instances under one (:mod:`service.supervisor`).
 """
 
 from __future__ import annotations
@@ -57,8 +59,26 @@ def parse_args(argv=None) -> dict:
                    help="start even though zenoh takes unauthenticated peers while the "
                    "HTTP token is set (a warning is logged)")
     p.add_argument("--server", choices=["uvicorn", "granian"], help="HTTP server")
+    c = p.add_argument_group("scale-out (docs/service.md, Scale-out)")
+    c.add_argument("--instance", help="this instance's name")
+    c.add_argument("--instances", help="every instance's name, comma-separated: the plants "
+                   "are sharded over them")
+    c.add_argument("--assign", action="append", metavar="PLANT=INSTANCE",
+                   help="serve PLANT on INSTANCE, whatever the hash rule says (repeatable)")
+    c.add_argument("--url", help="this instance's HTTP address as the others reach it")
+    c.add_argument("--workers", type=int, default=1, metavar="N",
+                   help="run N instances on this machine under one zenoh router, HTTP on "
+                   "--port, --port + 1, ...")
     p.add_argument("--log-level")
     a = p.parse_args(argv)
+    if a.workers < 1:
+        p.error("--workers: at least 1")
+    assign = None
+    if a.assign:
+        pairs = [x.partition("=") for x in a.assign]
+        if any(not sep or not k or not v for k, sep, v in pairs):
+            p.error("--assign takes PLANT=INSTANCE")
+        assign = {k: v for k, _, v in pairs}
     top = {k: v for k, v in {
         "host": a.host, "port": a.port, "scenario": a.scenario, "policy": a.policy,
         "seed": a.seed, "log_level": a.log_level, "server": a.server,
@@ -73,6 +93,9 @@ def parse_args(argv=None) -> dict:
                   "users": a.zenoh_users, "credentials": a.zenoh_credentials,
                   "tls_ca": a.zenoh_ca, "tls_cert": a.zenoh_cert, "tls_key": a.zenoh_key,
                   "mtls": a.zenoh_mtls, "acl": a.zenoh_acl, "insecure": a.zenoh_insecure},
+        "cluster": {"instance": a.instance, "assign": assign, "url": a.url,
+                    "instances": None if a.instances is None else
+                    [x.strip() for x in a.instances.split(",") if x.strip()]},
     }
     for g, vals in groups.items():
         vals = {k: v for k, v in vals.items() if v is not None}
@@ -144,12 +167,44 @@ def _serve_granian(app, settings: Settings) -> None:
         uvloop.run(run())
 
 
+def _workers(argv) -> int:
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--workers", type=int, default=1)
+    return p.parse_known_args(argv)[0].workers
+
+
 def main(argv=None) -> int:
     from .app import create_app
+    from .cluster import Cluster, ClusterError
 
+    argv = sys.argv[1:] if argv is None else list(argv)
+    router = bool(argv) and argv[0] == "router"
+    if router:
+        argv = argv[1:]
     settings = settings_from(argv)
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    workers = _workers(argv)
+    if router or workers > 1:
+        from . import supervisor
+        from .zenoh_security import ZenohSecurityError
+
+        if workers > 1 and settings.cluster.instances:
+            print("error: --workers names its own instances (INSTANCE-0 … INSTANCE-N-1): "
+                  "leave out --instances (WNCS_CLUSTER__INSTANCES)", file=sys.stderr)
+            return 2
+        try:
+            if router:
+                return supervisor.run_router(settings)
+            return supervisor.run_workers(settings, argv, workers)
+        except ZenohSecurityError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    try:
+        Cluster(settings)  # the scale-out settings' start check
+    except ClusterError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if settings.zenoh.enabled:
         # the zenoh start check, before anything listens: a refusal is one line, no trace
         from .zenoh_security import ZenohSecurityError, service_config

@@ -20,6 +20,7 @@ from starlette.routing import Match
 from . import __version__
 from .api import ops, plants, replies, step
 from .api.deps import Services
+from .cluster import Cluster, ClusterRedirect, document_redirects
 from .config import Settings, get_settings
 from .controller import Plants
 from .errors import BadInputError, PlantNotFoundError, SlotConflictError
@@ -47,15 +48,19 @@ def build_services(settings: Settings) -> Services:
         model_default=settings.model.default, loss_rates_file=settings.model.loss_rates,
         models=models, metrics=metrics, slot_ms=settings.slot.slot_ms,
     )
-    default_cfg = PlantConfig(scenario=settings.scenario, policy=settings.policy,
-                              seed=settings.seed)
-    default = registry.put("default", default_cfg, model_path=settings.model.path)
-    svc = Services(settings=settings, metrics=metrics, models=models, plants=registry)
+    cluster = Cluster(settings)
+    default = None
+    if cluster.owns("default"):  # sharded, the plant default lives on one instance
+        default_cfg = PlantConfig(scenario=settings.scenario, policy=settings.policy,
+                                  seed=settings.seed)
+        default = registry.put("default", default_cfg, model_path=settings.model.path)
+    svc = Services(settings=settings, metrics=metrics, models=models, plants=registry,
+                   cluster=cluster)
     svc.batcher = step.StepBatcher(svc)
     if settings.state.dir is not None:
         svc.store = StateStore(settings.state.dir, settings.state.every, metrics)
         _restore(svc, default)
-    st = default.model
+    st = None if default is None else default.model
     svc.info["model"] = (
         None if st is None else {"loaded": st.actor is not None, "reason": st.reason}
     )
@@ -65,6 +70,10 @@ def build_services(settings: Settings) -> Services:
 def _restore(svc: Services, default) -> None:
     for snap in svc.store.load_all():
         plant_id = snap["plant"]
+        if not svc.cluster.owns(plant_id):
+            log.info("state of plant %s left to instance %s (the sharding rule)", plant_id,
+                     svc.cluster.rule_owner(plant_id))
+            continue
         try:
             cfg = PlantConfig.model_validate(snap["config"])
             if plant_id == "default":
@@ -105,8 +114,12 @@ async def lifespan(app: FastAPI):
     gc.freeze()
     svc.ready = True
     app.state.svc = svc
-    log.info("serving %d plant(s); default: %s with %s", len(svc.plants.plants),
-             svc.plants.get("default").sc.name, svc.plants.get("default").answering)
+    if "default" in svc.plants:
+        log.info("serving %d plant(s); default: %s with %s", len(svc.plants.plants),
+                 svc.plants.get("default").sc.name, svc.plants.get("default").answering)
+    else:
+        log.info("serving %d plant(s) as instance %s of %s", len(svc.plants.plants),
+                 svc.cluster.name, ", ".join(svc.cluster.instances))
     try:
         yield
     finally:
@@ -256,6 +269,7 @@ def create_app() -> FastAPI:
     # added first = inner: the size limit wraps the step fast path
     app.add_middleware(step.StepFastPath, root=app)
     app.add_middleware(BodyLimit, limit_of=limit_of)
+    app.add_middleware(ClusterRedirect, root=app)  # outermost: a redirect reads no body
 
     def openapi():
         if app.openapi_schema is None:
@@ -265,7 +279,7 @@ def create_app() -> FastAPI:
             req = StepRequest.model_json_schema(ref_template="#/components/schemas/{model}")
             comps.update(req.pop("$defs", {}))
             comps["StepRequest"] = req
-            app.openapi_schema = schema
+            app.openapi_schema = document_redirects(schema)
         return app.openapi_schema
 
     app.openapi = openapi

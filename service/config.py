@@ -9,11 +9,12 @@ double underscore, e.g. ``WNCS_ZENOH__ENABLED=true``,
 
 from __future__ import annotations
 
+import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, Field, SecretStr
+from pydantic import BaseModel, Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]
@@ -118,6 +119,50 @@ class SecuritySettings(BaseModel):
     max_body_bytes: int = Field(4 * 1024 * 1024, ge=1024, description="Request size limit.")
 
 
+INSTANCE_NAME = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}$"
+
+
+class ClusterSettings(BaseModel):
+    """Scale-out (docs/service.md, Scale-out): the instances that share the plants over
+    one zenoh network. With no ``instances`` this instance owns every plant."""
+
+    instance: str = Field("main", pattern=INSTANCE_NAME,
+                          description="This instance's name (zenoh keys, the sharding rule).")
+    instances: list[str] = Field(
+        default_factory=list, description="Every instance's name, this one's included; the "
+        "plants are sharded over them (none: this instance owns every plant)."
+    )
+    assign: dict[str, str] = Field(
+        default_factory=dict, description="Explicit plant -> instance map; the plants it "
+        "does not name go by the hash rule."
+    )
+    url: str | None = Field(
+        None, description="This instance's HTTP address as others reach it "
+        "(default: http://{host}:{port}); the redirects and GET /v1/plants give it."
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        names = set(self.instances)
+        for n in self.instances:
+            if not re.match(INSTANCE_NAME, n):
+                raise ValueError(f"cluster instance name {n!r}: letters, digits, -_. only")
+        if len(names) != len(self.instances):
+            raise ValueError("WNCS_CLUSTER__INSTANCES names an instance twice")
+        if names and self.instance not in names:
+            raise ValueError(f"WNCS_CLUSTER__INSTANCE {self.instance!r} is not one of "
+                             f"WNCS_CLUSTER__INSTANCES {sorted(names)}")
+        for plant, owner in self.assign.items():
+            if owner not in (names or {self.instance}):
+                raise ValueError(f"WNCS_CLUSTER__ASSIGN gives plant {plant!r} to {owner!r}, "
+                                 "which is not one of WNCS_CLUSTER__INSTANCES")
+        return self
+
+    @property
+    def sharded(self) -> bool:
+        return len(self.instances) > 0
+
+
 class Settings(BaseSettings):
     """Settings of one service process."""
 
@@ -142,6 +187,7 @@ class Settings(BaseSettings):
     slot: SlotSettings = Field(default_factory=SlotSettings)
     state: StateSettings = Field(default_factory=StateSettings)
     security: SecuritySettings = Field(default_factory=SecuritySettings)
+    cluster: ClusterSettings = Field(default_factory=ClusterSettings)
 
     @property
     def scenarios_dir(self) -> Path:

@@ -133,6 +133,9 @@ class ZenohFront:
         self._wake: asyncio.Event | None = None
         self._loop = None
         self._events = None  # the transport events listener (zenoh_sessions metric)
+        # sharded (service.cluster): the subscriber and queryable of each plant it owns
+        self._cluster = None
+        self._own: dict[str, list] = {}
 
     # ------------------------------------------------------------------ life cycle
     async def start(self):
@@ -156,11 +159,20 @@ class ZenohFront:
         # One subscriber for all inputs: zenoh runs each subscriber's callback on its
         # own thread, so separate csi / sensor / ack subscribers would lose the order
         # the simulator publishes in (all of slot t−1's packets before slot t's CSI).
-        self._decl = [
-            s.declare_subscriber(SUBSCRIBED, self._on_sample,
-                                 allowed_origin=zenoh.Locality.REMOTE),
-            s.declare_queryable(QUERYABLE_KEYS[0].replace("{plant}", "*"), self._on_query),
-        ]
+        cluster = self.svc.cluster
+        if cluster is not None and cluster.sharded:
+            # only the plants it owns, so that zenoh routes each plant's traffic to its
+            # owner alone; each plant's inputs still come through one subscriber
+            self._cluster = cluster
+            cluster.start(s)
+            for plant_id in list(self.svc.plants.plants):
+                self.claim(plant_id)
+        else:
+            self._decl = [
+                s.declare_subscriber(SUBSCRIBED, self._on_sample,
+                                     allowed_origin=zenoh.Locality.REMOTE),
+                s.declare_queryable(QUERYABLE_KEYS[0].replace("{plant}", "*"), self._on_query),
+            ]
         self._task = asyncio.create_task(self._slot_task(), name="zenoh-slot-task")
         self.running = True
         log.info("zenoh %s up (listen %s, connect %s)", self.settings.mode,
@@ -174,12 +186,15 @@ class ZenohFront:
                 await self._task
             except asyncio.CancelledError:
                 pass
-        for d in self._decl + list(self._pub.values()):
+        if self._cluster is not None:
+            self._cluster.stop()  # the tokens first: nobody sends to a leaving owner
+        for d in self._decl + [d for ds in self._own.values() for d in ds] \
+                + list(self._pub.values()):
             try:
                 d.undeclare()
             except Exception:  # already gone with the session
                 pass
-        self._decl, self._pub = [], {}
+        self._decl, self._pub, self._own = [], {}, {}
         if self._events is not None:
             try:
                 self._events.undeclare()
@@ -405,9 +420,29 @@ class ZenohFront:
             if sent[sc.M + n]:
                 self._publish(f"wncs/{plant}/actuator/{n}/cmd", _cmd(s, ctl.u_prev_tx[n]))
 
+    def claim(self, plant_id: str) -> None:
+        """Sharded: subscribe to a plant this instance now owns, answer its step queries,
+        and announce it (the token last, once its traffic has somewhere to go)."""
+        if self._cluster is None or plant_id in self._own or self.session is None:
+            return
+        s = self.session
+        self._own[plant_id] = [
+            s.declare_subscriber(f"wncs/{plant_id}/**", self._on_sample,
+                                 allowed_origin=zenoh.Locality.REMOTE),
+            s.declare_queryable(QUERYABLE_KEYS[0].format(plant=plant_id), self._on_query),
+        ]
+        self._cluster.claim(plant_id)
+
     def forget(self, plant_id: str) -> None:
         """A deleted plant: its open slot and its publishers go (its messages are then
-        dropped as for an unknown plant)."""
+        dropped as for an unknown plant; sharded, they are no longer routed here)."""
+        if self._cluster is not None:
+            self._cluster.release(plant_id)
+            for d in self._own.pop(plant_id, ()):
+                try:
+                    d.undeclare()
+                except Exception:  # the session may be closing
+                    pass
         self._pending.pop(plant_id, None)
         prefix = f"wncs/{plant_id}/"
         for key in [k for k in self._pub if k.startswith(prefix)]:

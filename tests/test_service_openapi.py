@@ -52,10 +52,14 @@ def test_openapi_documents_every_status_and_the_token():
         ("post", "/v1/plants/{plant_id}/reset"): {"200", "401", "404", "422", "503"},
         ("get", "/v1/plants/{plant_id}/state"): {"200", "401", "404", "422", "503"},
         ("get", "/v1/model"): {"200", "401", "404", "422", "503"},
+        ("get", "/v1/plants"): {"200", "401", "503"},
         ("get", "/metrics"): {"200", "401", "503"},
         ("get", "/readyz"): {"200", "503"},
         ("get", "/healthz"): {"200"},
     }
+    for op in expect:  # a plant another instance serves: the owner's address (scale-out)
+        if op[1] == "/step" or op[1].startswith("/v1/plants/") or op[1] == "/v1/model":
+            expect[op] = expect[op] | {"307"}
     for (method, path), statuses in expect.items():
         op = paths[path][method]
         assert set(op["responses"]) == statuses, (method, path, sorted(op["responses"]))

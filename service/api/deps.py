@@ -28,6 +28,7 @@ class Services:
     store: StateStore | None = None
     zenoh: Any = None
     batcher: Any = None  # service.api.step.StepBatcher, made with the services
+    cluster: Any = None  # service.cluster.Cluster: who owns which plant
     ready: bool = False
     info: dict = field(default_factory=dict)
 

@@ -1,4 +1,4 @@
-"""PUT and DELETE /v1/plants/{plant_id}, GET …, POST …/reset, GET …/state."""
+"""GET /v1/plants; PUT and DELETE /v1/plants/{plant_id}, GET …, POST …/reset, GET …/state."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from typing import Annotated
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Path, Response
+from pydantic import BaseModel, Field
 
 from ..errors import BadInputError
 from ..schemas import PLANT_ID, PlantConfig, PlantState, PlantSummary
@@ -16,6 +17,26 @@ from .deps import READ_OPENAPI, ReadTokenDep, ServicesDep, TokenDep
 router = APIRouter(prefix="/v1/plants", tags=["plants"])
 PlantId = Annotated[str, Path(pattern=PLANT_ID, description="Plant id (letters, digits, -_.)")]
 _BAD_ID = replies.invalid("The plant id is not one (letters, digits, -_., at most 64).")
+
+
+class PlantOwner(BaseModel):
+    plant: str = Field(description="Plant id.")
+    owner: str = Field(description="The instance that serves it (cluster.instance).")
+    url: str | None = Field(description="The owner's HTTP address; null when it does not "
+                            "answer over zenoh.")
+
+
+class PlantList(BaseModel):
+    instance: str = Field(description="The instance that answered.")
+    plants: list[PlantOwner] = Field(description="Every plant of every instance, by id.")
+
+
+@router.get("", summary="Every plant, the instance that serves it and its HTTP address",
+            openapi_extra=READ_OPENAPI,
+            responses={**replies.STARTING, **replies.UNAUTHORIZED})
+async def list_plants(svc: ServicesDep, _read: ReadTokenDep) -> PlantList:
+    plants = await svc.cluster.listing(list(svc.plants.plants))
+    return PlantList(instance=svc.cluster.name, plants=[PlantOwner(**p) for p in plants])
 
 
 @router.put("/{plant_id}", summary="Create or replace a plant (replacing resets it)",
@@ -38,6 +59,8 @@ async def put_plant(plant_id: PlantId, config: PlantConfig, svc: ServicesDep,
                             "stabilisable?") from None
     if svc.store is not None:
         svc.store.save(ctl)
+    if svc.zenoh is not None:  # sharded: subscribe to it and announce it
+        svc.zenoh.claim(plant_id)
     # the plant lives until replaced: like start-up's objects (app.lifespan), keep what
     # is alive now out of the full collections that would walk it at every one of them
     gc.freeze()
