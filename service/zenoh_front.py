@@ -301,6 +301,8 @@ class ZenohFront:
 
     def _handle_sample(self, key, payload, t_recv, encoding=None):
         parts = key.split("/")
+        if len(parts) < 3:  # wncs/{plant} alone: the subscriber's ** matches it too
+            return self._drop(parts[-1], "malformed")
         plant, what = parts[1], parts[2]
         if what not in _INPUTS:
             return None  # outputs of this or another controller

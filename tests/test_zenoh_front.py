@@ -325,7 +325,7 @@ def test_a_flood_of_one_plants_keys_costs_the_other_plants_nothing():
     import threading
 
     import zenoh
-    from service_helpers import zenoh_front
+    from service_helpers import wait_connected, zenoh_front
 
     from sim.transports import zenoh_config
 
@@ -340,7 +340,8 @@ def test_a_flood_of_one_plants_keys_costs_the_other_plants_nothing():
             "wncs/*/schedule", lambda smp: heard.put(
                 (str(smp.key_expr).split("/")[1], json.loads(smp.payload.to_bytes())["slot"])))
         attacker = zenoh.open(zenoh_config(svc.settings.zenoh.listen[0], mode="peer"))
-        time.sleep(0.3)  # the subscription and the attacker reach the service
+        wait_connected(attacker)  # its messages reach the service from the first one on
+        time.sleep(0.3)  # the subscription reaches the service
         rng = np.random.default_rng(7)
         slot = {"default": -1, "calm": -1}
 
@@ -383,6 +384,7 @@ def test_a_flood_of_one_plants_keys_costs_the_other_plants_nothing():
             ("wncs/default/uplink", b"\x00\x01\x02", "malformed"),
             ("wncs/default/uplink", json.dumps({"slot": 1, "csi": csi}).encode(), "late"),
             ("wncs/default/uplink", b"{" + b" " * limit + b"}", "malformed"),  # over the limit
+            ("wncs/default", b"{}", "malformed"),  # no key of the front's
         ]
         # bursts within the share: each message counted by its reason, every slot answered
         base, want = dropped("default"), {}
