@@ -103,6 +103,8 @@ class HttpTransport:
                 self._local.conn = None
                 if attempt:
                     raise TransportError(f"{method} {path}: {type(e).__name__}: {e}") from None
+        if r.status == 307 and r.getheader("Location"):
+            r, raw = self._redirected(method, path, r.getheader("Location"), data)
         try:
             payload = json.loads(raw) if raw else None
         except ValueError:
@@ -111,6 +113,23 @@ class HttpTransport:
             detail = payload.get("detail") if isinstance(payload, dict) else payload
             raise TransportError(f"{method} {path}: HTTP {r.status}: {detail}")
         return payload
+
+    def _redirected(self, method: str, path: str, location: str, data):
+        """The same request to the instance that serves the plant (a sharded service
+        answers 307 for a plant of another instance), on a connection of its own."""
+        u = urlparse(location)
+        c = http.client.HTTPConnection(u.hostname or self.host, u.port or 80,
+                                       timeout=self.timeout_s)
+        try:
+            c.request(method, u.path + (f"?{u.query}" if u.query else ""), body=data,
+                      headers=self.headers)
+            r = c.getresponse()
+            return r, r.read()
+        except (OSError, http.client.HTTPException) as e:
+            raise TransportError(f"{method} {path} at {location}: {type(e).__name__}: "
+                                 f"{e}") from None
+        finally:
+            c.close()
 
     def metrics_text(self) -> str:
         """``GET /metrics`` (Prometheus text), on its own short-lived connection."""

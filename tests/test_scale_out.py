@@ -420,3 +420,36 @@ def test_workers_start_shard_and_stop_with_their_supervisor(tmp_path, how):
         for k in _children(sup.pid) if sup.poll() is None else []:
             os.kill(k, signal.SIGKILL)
         log.close()
+
+
+@pytest.mark.slow
+def test_the_simulator_drives_plants_of_both_workers_by_key(tmp_path):
+    """``sim run`` over zenoh against ``--workers 2``: the plants are created through one
+    worker (the 307s followed), their traffic goes by key to whichever worker owns each,
+    and the trajectory is the in-process one of the same seed."""
+    port, zport = free_port(), free_port()
+    log = open(tmp_path / "log", "wb")
+    sup = _service(["--workers", "2", "--host", "127.0.0.1", "--port", str(port),
+                    "--policy", POLICY, "--listen", f"tcp/127.0.0.1:{zport}"], log)
+    common = ["--plants", "4", "--slots", "40", "--no-pacing", "--policy", POLICY,
+              "--seed", "3", "--json"]
+    try:
+        _wait(lambda: _ready(port) and _ready(port + 1), 90, "workers ready")
+        out = subprocess.run(
+            [sys.executable, "-m", "sim", "run", "--transport", "zenoh", "--connect",
+             f"tcp/127.0.0.1:{zport}", "--url", f"http://127.0.0.1:{port}", *common],
+            capture_output=True, text=True, cwd=ROOT, timeout=300)
+        assert out.returncode == 0, out.stderr[-3000:]
+        listed = json.loads(_get(port + 1, "/v1/plants")[2])["plants"]
+    finally:
+        _stop([sup])
+        log.close()
+    names = ("main-0", "main-1")
+    assert {e["plant"]: e["owner"] for e in listed if e["plant"] != "default"} == {
+        f"plant{i}": owner_by_rule(f"plant{i}", names) for i in range(4)}
+    assert {e["owner"] for e in listed} == set(names)  # both workers serve plants
+    ref = subprocess.run([sys.executable, "-m", "sim", "run", "--transport", "inproc",
+                          *common], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert ref.returncode == 0, ref.stderr[-3000:]
+    got, want = json.loads(out.stdout), json.loads(ref.stdout)
+    assert got["J_true"] == want["J_true"] and got["J_est"] == want["J_est"]
