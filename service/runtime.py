@@ -26,6 +26,8 @@ import math
 import multiprocessing
 import os
 import queue
+import signal
+import sys
 import threading
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -150,17 +152,35 @@ _POOL_LOCK = threading.Lock()
 _POOL_FAILED = False
 
 
+def _estimator_init(parent: int) -> None:
+    """In the loss-rate process: the lowest CPU priority, and gone with the service. On
+    Linux the kernel sends it SIGKILL when the service dies, by ``kill -9`` too (tied to
+    the thread that starts it: the calibrator's, which lives as long as the process)."""
+    os.nice(19)
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:  # the service died before that was asked for
+        os._exit(0)
+
+
 def _pool() -> ProcessPoolExecutor | None:
     """The one child process of this service that estimates loss rates and designs
-    policies, at the lowest CPU priority; None where no child process can be started."""
+    policies, at the lowest CPU priority, ended with the service however it ends; None
+    where no child process can be started."""
     global _POOL, _POOL_FAILED
     with _POOL_LOCK:
         if _POOL is None and not _POOL_FAILED:
             try:
                 # spawn: a fresh interpreter (no copy of this process's threads or sessions);
-                # os.nice(19): the slots of this process go first when the CPUs are busy
+                # nice 19: the slots of this process go first when the CPUs are busy
                 _POOL = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=os.nice, initargs=(19,))
+                                            initializer=_estimator_init,
+                                            initargs=(os.getpid(),))
             except (OSError, ValueError) as e:
                 _POOL_FAILED = True
                 log.warning("no child process for loss rates (%s); estimating them on a "

@@ -249,3 +249,28 @@ def test_soak_refuses_zenoh_options_that_cannot_secure_its_service(tmp_path):
                         "--zenoh-ca", str(ca), "--minutes", "0.1"],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "--zenoh-cert" in p.stderr, p.stderr
+
+
+def test_a_killed_service_leaves_no_loss_rate_process_behind():
+    """``kill -9`` of a service whose loss-rate process runs (started by a plant of an
+    inline scenario): that process, and multiprocessing's helper beside it, go too."""
+    import httpx
+
+    from sim.service_proc import ServiceProcess, free_port
+    from wncs import scenario as scn
+
+    inline = scn.generate(3, 3, 2, 3, seed=11, bad_bias=1.5).to_dict()
+    svc = ServiceProcess(free_port())
+    svc.start()
+    try:
+        r = httpx.put(f"{svc.url}/v1/plants/own", json={"scenario": inline,
+                                                        "policy": "sa_aoi+sa_lqr"}, timeout=30)
+        assert r.status_code == 200 and r.json()["loss_rates"] == "estimating", r.text
+        _wait(lambda: any("multiprocessing" in c for c in _tree(svc.proc.pid).values()), 60,
+              "the loss-rate process running")
+        tree = _tree(svc.proc.pid)
+        svc.stop(kill=True)
+        _wait(lambda: not any(map(_alive, tree)), 60,
+              f"the service's children gone: {[tree[c] for c in tree if _alive(c)]}")
+    finally:
+        svc.stop()
