@@ -133,6 +133,7 @@ class ZenohFront:
         self._wake: asyncio.Event | None = None
         self._loop = None
         self._events = None  # the transport events listener (zenoh_sessions metric)
+        self._refused: dict[str, int] = {}  # slots refused in a row, per plant (logged once)
         # sharded (service.cluster): the subscriber and queryable of each plant it owns
         self._cluster = None
         self._own: dict[str, list] = {}
@@ -396,12 +397,21 @@ class ZenohFront:
         results = step_batch([(ctl, req, raw, t_recv) for _, ctl, req, raw, t_recv, _ in closing])
         for (plant, ctl, req, _, _, form), res in zip(closing, results, strict=True):
             if isinstance(res, (BadInputError, SlotConflictError)):
-                log.warning("plant %s slot %d over zenoh refused: %s", plant, req.slot, res)
+                # once per run of refusals: a flood of refused frames is counted, not logged
+                n = self._refused.get(plant, 0)
+                if n == 0:
+                    log.warning("plant %s slot %d over zenoh refused: %s (the refusals that "
+                                "follow it are counted, not logged)", plant, req.slot, res)
+                self._refused[plant] = n + 1
                 self._drop(plant, "malformed")
                 continue
             if isinstance(res, Exception):
                 log.error("zenoh step of plant %s failed", plant, exc_info=res)
                 continue
+            n = self._refused.pop(plant, 0)
+            if n > 1:
+                log.warning("plant %s stepped over zenoh again, after %d refused slots",
+                            plant, n)
             self._published(plant, ctl, req.slot, *res, form)
 
     def _published(self, plant, ctl, s, body, stepped, form=None):
@@ -446,6 +456,7 @@ class ZenohFront:
                 except Exception:  # the session may be closing
                     pass
         self._pending.pop(plant_id, None)
+        self._refused.pop(plant_id, None)
         prefix = f"wncs/{plant_id}/"
         for key in [k for k in self._pub if k.startswith(prefix)]:
             try:

@@ -314,7 +314,7 @@ def test_a_deleted_plant_is_unknown_to_the_zenoh_front(front):
     sub.undeclare()
 
 
-def test_a_flood_of_one_plants_keys_costs_the_other_plants_nothing():
+def test_a_flood_of_one_plants_keys_costs_the_other_plants_nothing(caplog):
     """Thousands of malformed, late, duplicate and oversized messages on one plant's csi,
     sensor, ack and uplink keys, from a session of their own, beside two plants stepping
     over zenoh in lock-step. In bursts that fit the plant's share of the inbox every junk
@@ -385,9 +385,13 @@ def test_a_flood_of_one_plants_keys_costs_the_other_plants_nothing():
             ("wncs/default/uplink", json.dumps({"slot": 1, "csi": csi}).encode(), "late"),
             ("wncs/default/uplink", b"{" + b" " * limit + b"}", "malformed"),  # over the limit
             ("wncs/default", b"{}", "malformed"),  # no key of the front's
+            # parses, and the plant refuses it (CSI of another shape): nothing changes
+            ("wncs/default/uplink", json.dumps({"slot": 2**62, "csi": [[1e-7]]}).encode(),
+             "malformed"),
         ]
         # bursts within the share: each message counted by its reason, every slot answered
         base, want = dropped("default"), {}
+        caplog.clear()
         for _ in range(10):
             for k in range(150):
                 key, payload, reason = junk[k % len(junk)]
@@ -400,6 +404,9 @@ def test_a_flood_of_one_plants_keys_costs_the_other_plants_nothing():
             assert dropped("default") == total, (dropped("default"), total)
             send("default"), send("calm")
             assert answered(["default", "calm"]) == {"default", "calm"}
+        # the refused frames are counted, and logged once per run of them (a burst)
+        logged = [r for r in caplog.records if "over zenoh refused" in r.getMessage()]
+        assert 1 <= len(logged) <= 10 < want["malformed"], (len(logged), want)
         # a flood beyond the share, sent as fast as the attacker can
         done, peak = threading.Event(), [0, 0]
 
