@@ -150,6 +150,7 @@ def cmd_run(args) -> int:
         return 2
     svc = None
     if args.spawn is not None:
+        import shutil
         import tempfile
 
         from .service_proc import ServiceProcess
@@ -159,7 +160,10 @@ def cmd_run(args) -> int:
                                           str(args.state_every)])
         try:
             svc.start()
-        except RuntimeError as e:
+        except BaseException as e:  # not started, or stopped by a signal while starting
+            shutil.rmtree(state_dir, ignore_errors=True)
+            if not isinstance(e, RuntimeError):
+                raise
             print(f"error: cannot start the service: {e}", file=sys.stderr)
             return 1
         args.url = svc.url
@@ -172,6 +176,7 @@ def cmd_run(args) -> int:
     finally:
         if svc is not None:
             svc.stop()
+            shutil.rmtree(state_dir, ignore_errors=True)  # the run's own: nothing to keep
 
 
 def _run(args, sc, faults, svc) -> int:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -274,3 +275,53 @@ def test_a_killed_service_leaves_no_loss_rate_process_behind():
               f"the service's children gone: {[tree[c] for c in tree if _alive(c)]}")
     finally:
         svc.stop()
+
+
+def _killed(argv, ready, how):
+    """Start ``python -m sim …argv``, wait until ``ready(tree)``, kill it ``how``; returns the
+    processes it had started, once every one of them is gone (a liveness bound)."""
+    p = subprocess.Popen([sys.executable, "-m", "sim", *argv], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        _wait(lambda: ready(_tree(p.pid)) or p.poll() is not None, 120, f"{argv[0]} running")
+        assert p.poll() is None, p.stderr.read().decode()[-2000:]
+        time.sleep(1.0)
+        tree = _tree(p.pid)
+        os.kill(p.pid, signal.SIGKILL if how == "SIGKILL" else signal.SIGTERM)
+        p.wait(60)
+        _wait(lambda: not any(map(_alive, tree)), 60,
+              f"every process {argv[0]} started gone: {[tree[c] for c in tree if _alive(c)]}")
+        return tree
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", pytest.param("SIGKILL", marks=pytest.mark.slow)])
+def test_killed_run_with_its_own_service_leaves_nothing_behind(how):
+    """``sim run --spawn`` killed mid-run: its service goes, and (SIGTERM) its state
+    directory, the run's own, too."""
+    from sim.service_proc import free_port
+
+    tree = _killed(["run", "--spawn", str(free_port()), "--slots", "100000", "--policy",
+                    "round_robin+lqr"],
+                   lambda t: any(" -m service " in c for c in t.values()), how)
+    cmd = next(c for c in tree.values() if " -m service " in c).split()
+    state = Path(cmd[cmd.index("--state-dir") + 1])
+    if how == "SIGTERM":
+        assert not state.exists(), state
+    else:  # nothing could remove it: the test does
+        shutil.rmtree(state, ignore_errors=True)
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", pytest.param("SIGKILL", marks=pytest.mark.slow)])
+def test_killed_load_leaves_no_worker_or_probe_behind(how):
+    """``sim load`` killed during a stage: its forked load workers and stall probe go (the
+    probe once its parent is gone: it looped for good before)."""
+    from sim.service_proc import ServiceProcess, free_port
+
+    with ServiceProcess(free_port()) as svc:
+        _killed(["load", "--url", svc.url, "--policy", "round_robin+lqr", "--slots", "300",
+                 "--min-steps", "0", "--start", "2", "--max-plants", "2", "--workers", "2"],
+                lambda t: sum(" -m sim load " in c for c in t.values()) >= 3, how)
