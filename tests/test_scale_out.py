@@ -453,3 +453,48 @@ def test_the_simulator_drives_plants_of_both_workers_by_key(tmp_path):
     assert ref.returncode == 0, ref.stderr[-3000:]
     got, want = json.loads(out.stdout), json.loads(ref.stdout)
     assert got["J_true"] == want["J_true"] and got["J_est"] == want["J_est"]
+
+
+@pytest.mark.slow
+def test_workers_behind_an_authenticating_router(tmp_path):
+    """``--workers 2`` with user/password on the router and an HTTP token: the workers join
+    with the service's credentials, and a PUT through the wrong worker lands on its owner
+    with the token sent again."""
+    (tmp_path / "users").write_text("svc:s3cret\n")
+    (tmp_path / "cred").write_text("svc:s3cret\n")
+    port = free_port()
+    log = open(tmp_path / "log", "wb")
+    sup = _service(["--workers", "2", "--host", "127.0.0.1", "--port", str(port),
+                    "--policy", POLICY, "--listen", f"tcp/127.0.0.1:{free_port()}",
+                    "--zenoh-users", str(tmp_path / "users"),
+                    "--zenoh-credentials", str(tmp_path / "cred"), "--token", "tok"], log)
+    names = ("main-0", "main-1")
+    plant = next(p for p in (f"plant{i}" for i in range(10))
+                 if owner_by_rule(p, names) == "main-1")
+    try:
+        _wait(lambda: _ready(port) and _ready(port + 1), 90, "workers ready")
+        headers = {"Content-Type": "application/json", "Authorization": "Bearer tok"}
+        body = json.dumps({"scenario": "L5-N5-M5", "policy": POLICY})
+        c = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+        c.request("PUT", f"/v1/plants/{plant}", body=body, headers=headers)
+        r = c.getresponse()
+        r.read()
+        c.close()
+        assert r.status == 307
+        assert r.getheader("Location") == f"http://127.0.0.1:{port + 1}/v1/plants/{plant}"
+        c = http.client.HTTPConnection("127.0.0.1", port + 1, timeout=10)
+        c.request("PUT", f"/v1/plants/{plant}", body=body,
+                  headers={"Content-Type": "application/json"})  # no token: refused
+        assert c.getresponse().status == 401
+        c.close()
+        c = http.client.HTTPConnection("127.0.0.1", port + 1, timeout=10)
+        c.request("PUT", f"/v1/plants/{plant}", body=body, headers=headers)
+        assert c.getresponse().status == 200
+        c.close()
+        _wait(lambda: {e["plant"]: e["owner"] for e in json.loads(
+            _get(port, "/v1/plants")[2])["plants"]}.get(plant) == "main-1",
+              what="the plant listed on the other worker")
+    finally:
+        _stop([sup])
+        log.close()
+    assert sup.returncode == 0, (tmp_path / "log").read_text()[-3000:]
