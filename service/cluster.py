@@ -84,6 +84,10 @@ class Cluster:
         self._tokens: dict[str, object] = {}
         self._decl: list = []
         self._session = None
+        # what every instance of one cluster must agree on, compared at start
+        self.rule = hashlib.sha256(json.dumps(
+            {"instances": sorted(self.instances), "assign": sorted(self.assign.items())}
+        ).encode()).hexdigest()[:16]
 
     # ------------------------------------------------------------------ the rule
     def rule_owner(self, plant_id: str) -> str:
@@ -95,8 +99,21 @@ class Cluster:
 
     # ------------------------------------------------------------------ zenoh
     def start(self, session) -> None:
-        """Announce this instance and follow the others' plant tokens (sharded only)."""
+        """Announce this instance and follow the others' plant tokens (sharded only).
+
+        Refuses (:class:`ClusterError`) when an instance of the same name already answers
+        on the network, or one that shards by other instances or assignments: either
+        would put a plant on two instances, or send its requests back and forth."""
         self._session = session
+        for info in self._infos(INSTANCE_KEY.format(instance="*")):
+            if info["instance"] == self.name:
+                raise ClusterError(f"an instance named {self.name} already answers on the "
+                                   f"zenoh network ({info['url']}): give each instance its "
+                                   "own WNCS_CLUSTER__INSTANCE (--instance)")
+            if info.get("rule") != self.rule:
+                raise ClusterError(f"instance {info['instance']} ({info['url']}) shards over "
+                                   "other instances or assignments: start every instance with "
+                                   "the same WNCS_CLUSTER__INSTANCES and WNCS_CLUSTER__ASSIGN")
         live = session.liveliness()
         key = INSTANCE_KEY.format(instance=self.name)
         self._decl = [
@@ -132,7 +149,8 @@ class Cluster:
     def _on_info(self, query) -> None:
         # answered on zenoh's thread: two constant strings, no controller touched
         try:
-            query.reply(query.key_expr, json.dumps({"instance": self.name, "url": self.url}))
+            query.reply(query.key_expr, json.dumps(
+                {"instance": self.name, "url": self.url, "rule": self.rule}))
         finally:
             query.drop()
 
@@ -174,15 +192,24 @@ class Cluster:
             url = self._urls.get(instance)
         return url
 
-    def _ask_urls(self, key: str, timeout: float = 1.0) -> None:
+    def _ask_urls(self, key: str) -> None:
+        for info in self._infos(key):
+            if info["instance"] != self.name:
+                self._urls[info["instance"]] = info["url"]
+
+    def _infos(self, key: str, timeout: float = 1.0) -> list[dict]:
+        """The answers of the instances' queryables on ``key``."""
+        out = []
         for reply in self._session.get(key, timeout=timeout):
             if reply.ok is None:
                 continue
             try:
                 info = json.loads(reply.ok.payload.to_bytes())
-                self._urls[str(info["instance"])] = str(info["url"])
+                out.append({"instance": str(info["instance"]), "url": str(info["url"]),
+                            "rule": info.get("rule")})
             except (ValueError, KeyError, TypeError):
                 log.warning("instance info on %s is not one", reply.ok.key_expr)
+        return out
 
     async def listing(self, local) -> list[dict]:
         """Every plant, its owner and the owner's HTTP address: ``local`` (this instance's

@@ -164,8 +164,13 @@ class ZenohFront:
         if cluster is not None and cluster.sharded:
             # only the plants it owns, so that zenoh routes each plant's traffic to its
             # owner alone; each plant's inputs still come through one subscriber
+            try:
+                cluster.start(s)
+            except Exception:  # refused: nothing of this instance stays on the network
+                await asyncio.to_thread(s.close)
+                self.session = None
+                raise
             self._cluster = cluster
-            cluster.start(s)
             for plant_id in list(self.svc.plants.plants):
                 self.claim(plant_id)
         else:

@@ -30,7 +30,7 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 from service_helpers import ROOT, csi_rows, free_port, make_app
 
-from service.cluster import Cluster, owner_by_rule, plant_of
+from service.cluster import Cluster, ClusterError, owner_by_rule, plant_of
 from service.config import Settings
 from service.supervisor import router_config, worker_argv
 from sim.transports import zenoh_config
@@ -269,6 +269,26 @@ def test_three_instances_shard_list_redirect_and_route(cluster):
 
 def _client_conf(port):
     return zenoh_config(f"tcp/127.0.0.1:{port}", mode="client")
+
+
+def test_an_instance_refuses_a_taken_name_and_another_rule():
+    port = free_port()
+    router = _router(port)
+    try:
+        with TestClient(_instance("a", port)):
+            twin = TestClient(_instance("a", port))
+            with pytest.raises(ClusterError, match="already answers"):
+                twin.__enter__()
+            other = make_app(policy=POLICY, cluster={"instance": "b", "instances": ["a", "b"]},
+                             zenoh={"enabled": True, "mode": "client",
+                                    "connect": [f"tcp/127.0.0.1:{port}"]})
+            with pytest.raises(ClusterError, match="shards over other instances"):
+                TestClient(other).__enter__()
+            # the refused left nothing on the network: b of the same rule starts
+            with TestClient(_instance("b", port)) as b:
+                assert b.get("/readyz").status_code == 200
+    finally:
+        router.close()
 
 
 def test_a_single_instance_owns_every_plant():
