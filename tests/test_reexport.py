@@ -33,6 +33,9 @@ from wncs.scenario import load  # noqa: E402
 MODELS = scenario_path("L10-N10-M10").parents[1] / "models"
 SHIPPED = ["L10-N10-M10", "L15-N15-M15", "L20-N20-M20"]
 HID = (24, 16)
+# nodes onnxruntime ran per call in the graphs that computed κ̂ by its erf chain
+ERF_GRAPH_NODES = {"L4-N5-M6": 62, "L5-N5-M5": 55, "L8-N10-M12": 67, "L10-N10-M10": 113,
+                   "L12-N15-M18": 74, "L15-N15-M15": 68, "L20-N20-M20": 123}
 
 
 @functools.cache
@@ -260,41 +263,88 @@ def _model_of(w):
     return m
 
 
-def test_kappa_in_the_graph_is_the_success_probability_for_any_positive_gain():
-    """½ + ½ erf(z/√2) of the graph against float64 1 − ε(γ) (wncs.channel), gains from
-    10⁻⁴⁵ to 10³⁸: within float32 rounding (6·10⁻⁸ absolute) plus what the float32
-    argument moves, 1e-6 relative in z; exactly the torch actor's float32 κ̂ on the
-    decade gains of the scenarios."""
-    sc, actor = actor_for("L5-N5-M5")
+def _graph_kappa(actor, sc, gains):
+    """κ̂ = ½ + ½e of the written graph for float32 ``gains`` (1-D), in float64."""
     n = sc.D * sc.L
-    g = np.concatenate([10.0 ** np.linspace(-45, 38, 4000), 10.0 ** np.arange(-10, 0),
-                        [0.0]])
-    g = np.resize(g, (len(g) + n - 1) // n * n).astype(np.float32)
+    g = np.resize(gains, (len(gains) + n - 1) // n * n).astype(np.float32)
     B = len(g) // n
     feeds = {k: np.zeros((B, *v.shape[1:]), np.float32)
              for k, v in ex.probe_states(actor, 1).items()}
     feeds["csi"] = g.reshape(B, sc.D, sc.L)
     w = ex.ActorGraph(actor)
     w.model()
-    sess = ex._session(ex.with_outputs(_model_of(w), [w.erf]))
-    e = sess.run([w.erf], feeds)[0].ravel().astype(np.float64)
-    kap = 0.5 + 0.5 * e
-    eps = np.finfo(np.float32).eps
+    sess = ex._session(ex.with_outputs(_model_of(w), [w.kappa_e]))
+    e = sess.run([w.kappa_e], feeds)[0].ravel().astype(np.float64)
+    return g, 0.5 + 0.5 * e, feeds
+
+
+def _success_f64(sc, g):
     with np.errstate(divide="ignore"):  # gain 0: z = −∞
-        gamma = snr(g.astype(np.float64), sc.p_max_dbm, sc.noise_dbm)
-        ref = success_probability(gamma, sc.rate, sc.blocklength)
-        # the slope of Φ(z) bounds what float32 rounding of the argument can move
-        h = g.astype(np.float64) * (1 + 4 * eps)
-        slope = np.abs(success_probability(snr(h, sc.p_max_dbm, sc.noise_dbm), sc.rate,
-                                           sc.blocklength) - ref)
-    assert np.all(np.isfinite(kap)) and kap.min() >= 0.0 and kap.max() <= 1.0
-    assert np.all(np.abs(kap - ref) <= 2 * eps + 30 * slope + 1e-6 * ref)
-    assert np.all(np.diff(kap[:4000]) >= -2 * eps)  # monotone in the gain
-    with torch.no_grad():
-        t = actor.features.kappa_hat(torch.from_numpy(feeds["csi"])).numpy().ravel()
-    dec = np.isin(g, np.float32(10.0 ** np.arange(-10, 0)))
-    np.testing.assert_allclose(kap[dec], t[dec], atol=2 * eps, rtol=0)
+        return success_probability(snr(g.astype(np.float64), sc.p_max_dbm, sc.noise_dbm),
+                                   sc.rate, sc.blocklength)
+
+
+def test_kappa_table_is_the_success_probability_within_its_stated_bound(monkeypatch):
+    """κ̂ of the graph (the table gathered at ln g) against float64 1 − ε(γ) (wncs.channel)
+    on float32 gains from 10⁻⁴⁵ to 10³⁸, densest where it rises: within the bound
+    ``kappa_table`` states (and the metadata records), which it nearly reaches; exactly 0
+    at gain 0 and 1 from 10⁻⁶ up, monotone; and a table of 1/64 the cells misses that
+    bound, so the check can fail."""
+    sc, actor = actor_for("L5-N5-M5")
+    radio = actor.features.radio
+    lo, inv_h, table, err = ex.kappa_table(radio)
+    hi = lo + len(table) / inv_h
+    rng = np.random.default_rng(4)
+    u = np.concatenate([np.linspace(lo - 0.5, hi + 0.5, 300_000),
+                        rng.uniform(lo, hi, 100_000)])
+    g = np.concatenate([np.exp(u), 10.0 ** np.linspace(-45, 38, 4000),
+                        10.0 ** np.arange(-10, 0), [0.0]])
+    g, kap, _ = _graph_kappa(actor, sc, g)
+    ref = _success_f64(sc, g)
+    d = np.abs(kap - ref)
+    assert 5e-6 < err < 1e-4
+    assert d.max() <= err and d.max() > err / 4
     assert kap[g == 0].max() == 0.0 and kap[g >= 1e-6].min() == 1.0
+    order = np.argsort(g, kind="stable")
+    assert np.all(np.diff(kap[order]) >= 0)
+    # coarser: a bound 64× as wide, and errors beyond the fine table's bound
+    monkeypatch.setattr(ex, "KAPPA_CELLS", ex.KAPPA_CELLS // 64)
+    ex.kappa_table.cache_clear()
+    try:
+        coarse = ex.kappa_table(radio)
+        g2, kap2, _ = _graph_kappa(actor, sc, g)
+        d2 = np.abs(kap2 - _success_f64(sc, g2))
+        assert d2.max() > err and d2.max() <= coarse[3]
+    finally:
+        monkeypatch.undo()
+        ex.kappa_table.cache_clear()
+
+
+@pytest.mark.parametrize("name", ["L10-N10-M10", "L20-N20-M20"])
+def test_turns_mask_threshold_is_the_torch_actors_to_the_last_bit(name):
+    """The turns mask compares the largest gain with ``half_gain``: on float32 gains within
+    ±4,096 ulps of it, and at the scenario's gain levels, the graph's mask is the torch
+    actor's (κ̂ > ½ through its erf chain) exactly."""
+    sc, actor = actor_for(name, control="turns", prior="alt")
+    g_star = np.float32(ex.half_gain(actor.features))
+    bits = np.int64(g_star.view(np.int32)) + np.arange(-4096, 4097)
+    near = bits.astype(np.int32).view(np.float32)
+    levels = np.asarray(sc.gains, np.float32)
+    gains = np.concatenate([near, levels])
+    n = len(gains)
+    feeds = {k: np.repeat(v, n, axis=0) for k, v in ex.probe_states(actor, 1).items()}
+    feeds["csi"] = np.full((n, sc.D, sc.L), 1e-12, np.float32)
+    feeds["csi"][:, sc.M:, 0] = gains[:, None]  # every actuator's best channel
+    feeds["aoi"] = np.ones((n, sc.D), np.float32)
+    model, _ = ex.actor_graph(actor)
+    sess = ex._session(ex.with_outputs(model, [ex.MASK]))
+    got = sess.run([ex.MASK], feeds)[0]
+    with torch.no_grad():
+        ref = actor.turn_mask(torch.from_numpy(feeds["csi"]), torch.from_numpy(feeds["aoi"]))
+    np.testing.assert_array_equal(got, ref.numpy())
+    assert got[:4097].max() == 0.0 and got[4097:8193].min() == 1.0  # the step is past g*
+    # κ̂ crosses ½ there in float64 too (within the float32 erf chain's rounding)
+    assert abs(_success_f64(sc, np.array([g_star]))[0] - 0.5) < 1e-5
 
 
 # ---------------------------------------------------------------------- the shipped actors
@@ -322,7 +372,7 @@ def test_every_shipped_actor_is_rebuilt_by_the_training_builder(path):
 def test_shipped_actor_keeps_the_interface_and_its_metadata(path):
     """SPEC §3 inputs and outputs with their shapes, opset ≥ 17, the metadata the service
     checks, the training config and the record of the re-export; fewer nodes run than the
-    graph it came from (the L5 actor's traced graph ran 98)."""
+    erf-chain graph it came from; κ̂ by the table, whose bound the metadata states."""
     model = onnx.load(str(path))
     meta = {p.key: p.value for p in model.metadata_props}
     K, M, N, L = (int(meta[k]) for k in "KMNL")
@@ -341,7 +391,16 @@ def test_shipped_actor_keeps_the_interface_and_its_metadata(path):
     if meta["control_output"] == "turns":
         assert meta["solver"].startswith("newton_schulz:") and meta["solver"].endswith(
             ":jacobi")
-    assert rx.node_counts(path)["run"] < (98 if "L5-" in path.name else 180)
+    # fewer nodes run than the erf-chain graphs they were re-exported from
+    assert rx.node_counts(path)["run"] < ERF_GRAPH_NODES[meta["scenario"]]
+    arrays = rx.named_arrays(model)
+    if "actor.features.x_scale" in arrays:  # a live branch reads κ̂: the table, its bound
+        sc = load(scenario_path(meta["scenario"]))
+        err = ex.kappa_table(builder.radio_constants(sc))[3]
+        assert meta[ex.KAPPA_KEY] == f"table:{ex.KAPPA_CELLS}:max_err={err:.2g}"
+        assert not any(n.op_type == "Erf" for n in model.graph.node)
+    else:
+        assert ex.KAPPA_KEY not in meta
 
 
 def test_reexporting_a_shipped_actor_reproduces_it_exactly(tmp_path):

@@ -10,8 +10,11 @@ The graph is written node by node from the actor's modules (:class:`ActorGraph`)
 traced: onnxruntime at batch 1 pays for every node it runs, so the graph computes the
 policy of :class:`training.policies.Actor` with as few run-time nodes as it can. The
 affine parts of the input normalisation are folded into the first layers' weights, the
-parts with a logarithm share one Log, κ̂ = 1 − ε(γ) enters as erf(z/√2) (κ̂ = ½ + ½ erf,
-the ½ folded into its consumers), the VoI quadratic forms are Gemms, the prior's
+parts with a logarithm share one Log, κ̂ = 1 − ε(γ) is gathered from a table at the cell
+of that Log's ln g (:func:`kappa_table`; its error bound against 1 − ε(γ) goes into the
+metadata; stored as e = 2κ̂ − 1, the ½ folded into its consumers), the ``turns`` mask
+compares the gain with the torch actor's κ̂ = ½ threshold (:func:`half_gain`), the VoI
+quadratic forms are Gemms, the prior's
 broadcast over channels is a column block of the output layer, and a branch whose
 output layer is zero is a constant. The trained parameters are stored as they were
 trained (initializers ``actor.<state_dict key>``) and the folded weights are constant
@@ -23,6 +26,7 @@ written when the two disagree.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import subprocess
@@ -35,6 +39,7 @@ import torch
 from onnx import TensorProto, helper, numpy_helper
 from torch import nn
 
+from wncs.channel import success_probability
 from wncs.modelmeta import ModelMismatchError, check_model_metadata
 from wncs.policies import TURN_PRIORITY
 
@@ -45,6 +50,7 @@ IR_VERSION = 9
 MASK = "turn_mask"  # the ``turns`` output's actuator mask (B, N), a named tensor of the graph
 DEAD_KEY = "dead_branches"  # metadata: branches whose output layer is zero (not stored)
 SCALES_KEY = "input_scales"  # metadata: the input scales, when no live branch holds them
+KAPPA_KEY = "kappa_hat"  # metadata: how the graph computes κ̂ and its bound against 1 − ε(γ)
 LN10, LN2 = math.log(10.0), math.log(2.0)
 FOLD_LIMIT = 1 << 16
 """Extra weights (floats) a linear form may cost to save run-time nodes: the symlog split
@@ -65,6 +71,66 @@ def git_commit(root=None) -> str:
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+# ---------------------------------------------------------------------- κ̂ by table
+KAPPA_CELLS = 1 << 16
+"""Cells of the κ̂ table over the gains where 1 − ε(γ) rises from 10⁻⁹ to 1 − 10⁻⁹."""
+KAPPA_TAIL = 1e-9
+
+
+def _success(radio, u):
+    """1 − ε(γ) in float64 at ln-gains ``u`` (wncs.channel, paper eq. 3)."""
+    snr_, rate, bl = radio
+    with np.errstate(divide="ignore"):  # γ → 0: z → −∞
+        return success_probability(np.exp(np.asarray(u, np.float64)) * snr_, rate, bl)
+
+
+@functools.cache
+def kappa_table(radio: tuple) -> tuple[float, float, np.ndarray, float]:
+    """(lo, 1/h, e, max_err): κ̂(g) = ½ + ½ e[clip(⌊(ln g − lo)/h⌋, 0, n − 1)].
+
+    The n = KAPPA_CELLS cells of width h span ln g ∈ [lo, lo + n h], where 1 − ε(γ)
+    rises from KAPPA_TAIL to 1 − KAPPA_TAIL; the first and last cells also take every
+    gain below and above. A cell holds the midpoint of the values of 1 − ε(γ) at its
+    edges (rounded to float32 through e = 2κ̂ − 1), which for a monotone function is
+    the value nearest to all of them. ``max_err`` bounds |κ̂ − (1 − ε(γ))| for every
+    float32 gain: half the largest rise over a cell, the tails, the float32 rounding of
+    e, and the largest slope times what float32 rounding of ln g and of the cell
+    arithmetic can move a gain (2⁻²² |ln g| + 2⁻²² n h).
+    """
+    u = np.linspace(math.log(1e-30), math.log(3.4e38), 400_001)
+    k = _success(radio, u)
+    lo, hi = u[k <= KAPPA_TAIL].max(), u[k >= 1 - KAPPA_TAIL].min()
+    n = KAPPA_CELLS
+    edges = np.linspace(lo, hi, n + 1)
+    ke = _success(radio, edges)
+    e = (ke[:-1] + ke[1:] - 1.0).astype(np.float32)  # 2 · midpoint − 1
+    h = (hi - lo) / n
+    slope = float(np.max(np.diff(ke)) / h)
+    err = max(float(np.max(np.diff(ke))) / 2, KAPPA_TAIL) + 2.0 ** -24 + slope * (
+        2.0 ** -22 * max(abs(lo), abs(hi)) + 2.0 ** -22 * n * h)
+    return float(lo), float(1 / h), e, err
+
+
+def half_gain(features) -> float:
+    """The largest float32 gain g with κ̂(g) ≤ ½ in the torch actor's float32 erf form
+    (Features.kappa_hat): κ̂ > ½ exactly for the gains above it (the turns mask)."""
+    def above(bits):
+        g = torch.from_numpy(np.asarray(bits, np.int32).view(np.float32))
+        with torch.no_grad():
+            return features.kappa_hat(g).numpy() > 0.5
+
+    lo, hi = 0, int(np.float32(np.inf).view(np.int32)) - 1  # positive float32 bit patterns
+    if above([lo])[0] or not above([hi])[0]:
+        raise ValueError("κ̂ does not cross ½ over the float32 gains")
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if above([mid])[0] else (mid, hi)
+    near = np.arange(hi - (1 << 14), hi + (1 << 14), dtype=np.int64)
+    if not np.array_equal(above(near), near >= hi):
+        raise ValueError("κ̂ > ½ is not monotone in the gain near its threshold")
+    return float(np.int32(hi - 1).view(np.float32))
 
 
 # ---------------------------------------------------------------------- graph writing
@@ -107,7 +173,7 @@ class ActorGraph:
 
     Features are written when first used (a constant branch needs none), in the order
     [symlog(x̂/x_s, P/p_s, u/u_s) or its two halves, ln CSI, ln(1 + AoI), ln(VoI + 10⁻³),
-    erf(z/√2)]; ``blocks`` maps them to the columns of the actor's feature vector.
+    2κ̂ − 1]; ``blocks`` maps them to the columns of the actor's feature vector.
     """
 
     def __init__(self, actor):
@@ -195,6 +261,7 @@ class ActorGraph:
             offset.append(np.ones(2 * nA))
             blocks += [(nA, "copy", 0, 1.0), (nA, "neg", 0, 1.0)]
         # (ln g / ln 10 + 5.5) / 3
+        self.o_ln_csi = sum(len(f) for f in floor)
         part(self.cf, DL, 1e-30, 0.0, DL, "copy", self.o_csi, 1 / (3 * LN10))
         if ft.use_aoi:  # ln(1 + max(AoI, 0)) / 2
             part("aoi", D, 0.0, 1.0, D, "copy", self.o_aoi, 0.5)
@@ -208,19 +275,18 @@ class ActorGraph:
         return g.op("Log", x), blocks
 
     @cached_property
-    def erf(self) -> str:
-        """e = erf(z/√2) (B, (M+N)·L), κ̂ = Φ(z) = ½ + ½e of every pair (paper eq. 3).
-
-        z/√2 = (ln a − r ln 2) / √((2/l)(1 − a⁻²) + ε), a = 1 + g·P/σ²: Features.kappa_hat
-        with the constants gathered (ε = 2 ln²2 · 10⁻³⁰ keeps its floor)."""
-        g = self.g
-        snr, rate, bl = self.actor.features.radio
-        a = g.op("Add", g.op("Mul", self.cf, g.const(snr)), g.const(1.0))
-        num = g.op("Sub", g.op("Log", a), g.const(rate * LN2))
-        var = g.op("Mul", g.op("Sub", g.const(1.0), g.op("Pow", a, g.const(-2.0))),
-                   g.const(2.0 / bl))
-        den = g.op("Sqrt", g.op("Add", var, g.const(2 * LN2 ** 2 * 1e-30)))
-        return g.op("Erf", g.op("Div", num, den))
+    def kappa_e(self) -> str:
+        """e = 2κ̂ − 1 (B, (M+N)·L), κ̂ = 1 − ε(γ) of every pair (paper eq. 3), from the
+        table of :func:`kappa_table` gathered at the cell of ln g (the CSI block of the
+        shared Log): 6 nodes where the erf chain of Features.kappa_hat took 11."""
+        g, DL = self.g, self.D * self.L
+        lo, inv_h, table, _ = kappa_table(self.actor.features.radio)
+        lg = g.op("Slice", self.logs[0], g.ints([self.o_ln_csi]), g.ints([self.o_ln_csi + DL]),
+                  g.ints([1]))
+        cell = g.op("Mul", g.op("Sub", lg, g.const(lo)), g.const(inv_h))
+        idx = g.op("Cast", g.op("Clip", cell, g.const(0.0), g.const(len(table) - 1.0)),
+                   to=TensorProto.INT64)
+        return g.op("Gather", g.const(table), idx, axis=0)
 
     @cached_property
     def voi_w(self) -> str:
@@ -271,7 +337,7 @@ class ActorGraph:
         parts.append(lg)
         blocks += b
         if ft.radio is not None:  # κ̂ = ½ + ½e
-            parts.append(self.erf)
+            parts.append(self.kappa_e)
             blocks.append((self.D * self.L, "copy", self.o_kap, 0.5))
         f = parts[0] if len(parts) == 1 else g.op("Concat", *parts, axis=1)
         return f, blocks
@@ -420,7 +486,7 @@ class ActorGraph:
         fd, n = a.features.dim, a.n_com
         parts = [f, self.a_flat]
         if a.cascade_kappa:
-            parts.append(g.op("Mul", self.a_flat, self.erf))
+            parts.append(g.op("Mul", self.a_flat, self.kappa_e))
             blocks = blocks + [(n, "copy", fd, 1.0, fd + n, 0.5), (n, "copy", fd + n, 0.5)]
         else:
             blocks = blocks + [(n, "copy", fd, 1.0)]
@@ -490,13 +556,13 @@ class ActorGraph:
         return 1 / jacobi_scaled(self.buf("Gs"))[1] if binary else np.ones(self.N)
 
     def turn_mask(self) -> str:
-        """(AoI > ½) ∧ (max_l κ̂ > ½) over the actuators, float (B, N); κ̂ > ½ in float32
-        is 1 + e > 1, i.e. e > 2⁻²⁴."""
-        g, M, D, L = self.g, self.M, self.D, self.L
-        emax = g.op("ReduceMax", g.op("Reshape", self.erf, g.ints([-1, D, L])), axes=[2],
-                    keepdims=0)
-        both = g.op("And", g.op("Greater", emax, g.const(2.0 ** -24)), self.owed)
-        sl = g.op("Slice", both, g.ints([M]), g.ints([D]), g.ints([1]))
+        """(AoI > ½) ∧ (max_l κ̂ > ½) over the actuators, float (B, N); κ̂ > ½ is a gain
+        above :func:`half_gain` (the float32 κ̂ of the torch actor is monotone there)."""
+        g, M, D = self.g, self.M, self.D
+        gmax = g.op("ReduceMax", "csi", axes=[2], keepdims=0)
+        usable = g.op("Greater", gmax, g.const(half_gain(self.actor.features)))
+        sl = g.op("Slice", g.op("And", usable, self.owed), g.ints([M]), g.ints([D]),
+                  g.ints([1]))
         return g.op("Cast", sl, to=TensorProto.FLOAT, out=MASK)
 
     def a_ctrl(self) -> None:
@@ -671,7 +737,9 @@ def export_actor(actor, path, scenario, metadata: dict) -> Path:
     metadata: at least ``algo``, ``mapping``, ``knowledge``, ``seed``, ``episodes``,
     ``eval_J``; scenario name, hash and sizes and the git commit are added here, and
     ``dead_branches`` when a branch is a constant (``input_scales`` when none reads the
-    features, so that :mod:`training.reexport` can still rebuild the actor).
+    features, so that :mod:`training.reexport` can still rebuild the actor), and
+    ``kappa_hat`` (``table:<cells>:max_err=<bound>``, :func:`kappa_table`) when the graph
+    holds the κ̂ table.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -684,6 +752,10 @@ def export_actor(actor, path, scenario, metadata: dict) -> Path:
     meta.pop(SCALES_KEY, None)
     if dead:
         meta[DEAD_KEY] = ",".join(dead)
+    meta.pop(KAPPA_KEY, None)
+    if any(n.op_type == "Gather" for n in model.graph.node):
+        meta[KAPPA_KEY] = (f"table:{KAPPA_CELLS}:max_err="
+                           f"{kappa_table(actor.features.radio)[3]:.2g}")
     held = {i.name for i in model.graph.initializer}
     if "actor.features.x_scale" not in held:  # no live branch reads the features
         meta[SCALES_KEY] = json.dumps({k: float(getattr(actor.features, k))
