@@ -318,7 +318,9 @@ def _http_worker(host, port, plant_ids, sc, policy, seed, slots, slot_ms, t0, to
         if g.s >= slots:
             continue
         for c, body in zip(g.conns, g.bodies(g.s), strict=True):
-            if len(c.out) >= 2 or not c.send(g.s, body):  # hopelessly behind, or no link
+            if len(c.out) >= 2:  # hopelessly behind: the slot is missed, not an error
+                misses += 1
+            elif not c.send(g.s, body):  # no link
                 errors += 1
     for g in groups:
         for c in g.conns:
