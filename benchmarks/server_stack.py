@@ -44,6 +44,7 @@ from benchmarks.step_latency import (
     put_plants,
     stats,
 )
+from service.config import Settings
 from sim.paths import scenario_path
 from sim.service_proc import ServiceProcess, free_port
 from wncs.scenario import load
@@ -142,7 +143,22 @@ def report(res: dict) -> str:
             cells.append(f"{fmt.format(med(by[s], f))} ({each})")
         ratio = med(by["granian"], f) / med(by["uvicorn"], f)
         lines.append(f"| {name} | {cells[0]} | {cells[1]} | {ratio:.2f} |")
-    lines.append("")
+    pairs = list(zip(by["uvicorn"], by["granian"], strict=False))
+
+    def each(f) -> str:
+        return ", ".join(f"{f(g) / f(u):.2f}" for u, g in pairs)
+
+    share = ", ".join(f"{u['sixteen']['server_cpu_share']:.2f} / "
+                      f"{g['sixteen']['server_cpu_share']:.2f}" for u, g in pairs)
+    lines += ["", "Turn by turn (granian / uvicorn of the same turn): service CPU a step "
+              f"{each(lambda r: r['one']['server_us_per_step'])} at 1 connection and "
+              f"{each(lambda r: r['sixteen']['server_us_per_step'])} at 16; steps/s at 16 "
+              f"connections {each(lambda r: r['sixteen']['steps_per_s'])}, with the service "
+              f"taking {share} of a core (uvicorn / granian); paced /step p50 "
+              f"{each(lambda r: r['paced']['step']['p50'])}, floor p50 "
+              f"{each(lambda r: r['paced']['floor']['p50'])}.", "",
+              f"The service's default server (`service/config.py`) at this run: "
+              f"{res['default']}; the other is `--server` (`WNCS_SERVER`).", ""]
     if res.get("notes"):
         lines += ["## Notes", "", *[f"- {x}" for x in res["notes"]], ""]
     return "\n".join(lines)
@@ -167,7 +183,7 @@ def main(argv=None) -> int:
            "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python "
            f"{platform.python_version()}", "commit": commit(),
            "load": " ".join(f"{x:.2f}" for x in os.getloadavg()), "notes": a.note,
-           "turns": []}
+           "turns": [], "default": Settings().server}
     for k in range(a.repeats):
         for stack in STACKS:
             res["turns"].append(turn(stack, k, a.seconds, a.slots, a.slots // 2))
