@@ -17,6 +17,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import logging  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from .config import Settings, get_settings  # noqa: E402
@@ -173,6 +174,22 @@ def _workers(argv) -> int:
     return p.parse_known_args(argv)[0].workers
 
 
+def _state_dir_unusable(directory) -> str | None:
+    """Why the state directory cannot take a snapshot (made when missing, written to once),
+    or None. At start a refusal is one line; later the writer counts failures and retries."""
+    if not directory:
+        return None
+    path = Path(directory)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".probe-"):
+            pass
+    except OSError as e:
+        return (f"state directory {str(path)!r} is not usable ({e.strerror or e}): give one "
+                "this process can write (--state-dir, WNCS_STATE__DIR), or none")
+    return None
+
+
 def main(argv=None) -> int:
     from .app import create_app
     from .cluster import Cluster, ClusterError
@@ -204,6 +221,10 @@ def main(argv=None) -> int:
         Cluster(settings)  # the scale-out settings' start check
     except ClusterError as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    reason = _state_dir_unusable(settings.state.dir)
+    if reason:
+        print(f"error: {reason}", file=sys.stderr)
         return 2
     if settings.zenoh.enabled:
         # the zenoh start check, before anything listens: a refusal is one line, no trace

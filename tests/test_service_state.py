@@ -12,6 +12,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 from service_helpers import csi_rows, free_port, make_app, outcome
 
@@ -176,3 +177,19 @@ def test_delete_removes_the_plant_its_state_file_and_metrics(tmp_path):
     with TestClient(make_app(**cfg)) as c:
         assert c.get("/v1/plants/gone").status_code == 404
         assert c.get("/v1/plants/kept/state").json()["slot"] == 2
+
+
+@pytest.mark.parametrize("make", ["file", "under_file"])
+def test_unusable_state_dir_refused_at_start_in_one_line(tmp_path, make):
+    """A state directory that cannot be made or written is refused at start with one line
+    naming it and the fix, exit status 2, no traceback (later failures are the writer's)."""
+    blocker = tmp_path / "blocker"
+    blocker.write_text("not a directory")
+    target = blocker if make == "file" else blocker / "state"
+    p = subprocess.run([sys.executable, "-m", "service", "--port", "0", "--state-dir",
+                        str(target)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: state directory "), p.stderr
+    assert str(target) in lines[0] and "--state-dir" in lines[0], lines
+    assert "Traceback" not in p.stderr
