@@ -11,6 +11,11 @@
 # Dependencies come from a wheelhouse in build/wheels/ when it holds wheels (made outside
 # the image, e.g. `pip wheel -w build/wheels ".[service]" "setuptools>=68"`; no index is
 # contacted then), else from the package index (PIP_INDEX_URL overrides it).
+# The slot kernels (wncs/kernels.py, numba) are compiled here (python -P: the installed
+# package, not /src) into its cache, site-packages/wncs/__pycache__/numba, which the image
+# ships read-only: the service loads them at start, before /readyz; on a CPU other than the
+# build host's it compiles them in memory at start (seconds) and writes nothing. No
+# compiler and no writable cache at run time; WNCS_KERNELS=numpy runs the numpy references.
 # Works with the classic builder and with BuildKit.
 ARG BASE_IMAGE=python:3.11-slim
 
@@ -36,6 +41,8 @@ RUN set -eu; \
     fi; \
     /opt/venv/bin/python -c "import importlib.util as u, sys; sys.exit('torch is installed' if u.find_spec('torch') else 0)"; \
     /opt/venv/bin/python -c "import service.app, onnxruntime, zenoh, uvicorn, prometheus_client"; \
+    /opt/venv/bin/python -P -c "import sys; from wncs import kernels; \
+sys.exit(0 if kernels.warm(kernels.DEFAULT_CACHE) else f'slot kernels: {kernels.status()}')"; \
     /opt/venv/bin/pip uninstall -y -q pip setuptools wheel 2>/dev/null || true; \
     rm -rf /tmp/wheels
 

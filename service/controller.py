@@ -28,6 +28,7 @@ import functools
 import json
 import logging
 import math
+import os
 import re
 import time
 from concurrent.futures import Future
@@ -36,12 +37,13 @@ from pathlib import Path
 
 import numpy as np
 
+import wncs.kernels
 from wncs import estimator
 from wncs.cost import aoi_next
-from wncs.mappings import knowledge
 from wncs.matching import from_channels
 from wncs.policies import LOSS_AWARE_SCHEDULERS, Observation, PolicyError
 from wncs.scenario import Scenario, ScenarioError, from_dict, load
+from wncs.slot import OnePlant, kappa
 
 from .errors import BadInputError, PlantNotFoundError, SlotConflictError
 from .metrics import Metrics
@@ -81,6 +83,11 @@ def _split(D, M: int):
     chans = [c if h else None
              for c, h in zip(D.argmax(axis=1).tolist(), D.any(axis=1).tolist(), strict=True)]
     return chans[:M], chans[M:]
+
+
+def _costs(x_hat, P, Q) -> tuple[float, float]:
+    """x̂ᵀQx̂ and Tr(QP) (wncs.cost.cost_parts, unbatched)."""
+    return float(x_hat @ Q @ x_hat), float(np.einsum("ij,ji->", Q, P))
 
 
 @functools.lru_cache(maxsize=64)
@@ -125,7 +132,7 @@ class Decision:
 @dataclass
 class Opened:
     """A step between :meth:`PlantController.begin` and its decision: slot s−1 closed on
-    copies, the observation of slot s built, nothing of the plant changed yet."""
+    copies, the state s(s) of slot s formed, nothing of the plant changed yet."""
 
     slot: int
     raw: bytes | None
@@ -135,12 +142,21 @@ class Opened:
     missed: int
     t_new: int
     saved: tuple | None  # scheduler memory and policy stream before begin, when randomised
-    obs: Observation
+    x_hat: np.ndarray  # (K,) x̂(s)
+    P: np.ndarray  # (K, K) P(s)
+    R: np.ndarray  # (K, K) its factor, P = R Rᵀ
+    u_rx: np.ndarray  # (N,) u_rx(s−1)
+    aoi: np.ndarray  # (M+N,) int64
+    G: np.ndarray  # (M+N, L) the CSI of slot s
     state_cost: float  # x̂ᵀQx̂ and Tr(QP) of the slot's prior
     est_cost: float
     errors: list | None = None  # the stages that raised in this step
     diverged: bool = False  # the estimator saturated in this step
-    R: np.ndarray | None = None  # factor of the slot's prior, P = R Rᵀ
+
+    def observation(self) -> Observation:
+        """s(s) as the batched policies take it (B = 1; views, no copies)."""
+        return Observation(t=np.array([self.t_new]), x_hat=self.x_hat[None], P=self.P[None],
+                           u_prev=self.u_rx[None], csi=self.G[None], aoi=self.aoi[None])
 
 
 class PlantController:
@@ -169,6 +185,7 @@ class PlantController:
         stand_in=None,
         pending: Future | None = None,
         loss_rates: str | None = None,
+        kernels: wncs.kernels.Compiled | None = None,
     ):
         self.id = plant_id
         self.config = config
@@ -183,10 +200,14 @@ class PlantController:
         self.metrics = metrics
         self._m = metrics.plant(plant_id)
         self._x0, self._P0 = self._prior(config)
+        # the compiled slot kernels (Plants warmed them at start), else the numpy references
+        self.kernels = kernels
         # the square-root mKF: the plant carries R (P = R Rᵀ), P is derived from it
         self.filter = estimator.LoopFilter(scenario.A, scenario.B, scenario.C, scenario.V,
-                                           scenario.W)
+                                           scenario.W, kernels=self.kernels)
         self._R0 = self.filter.factor(self._P0)
+        self._Q = np.ascontiguousarray(scenario.Q, dtype=np.float64)
+        self._one: dict[int, tuple] = {}  # id(policy) → (policy, its OnePlant)
         self._failing: dict[str, list] = {}  # stage → [failed slots, clean slots since]
         self._zero_u = np.zeros(scenario.N)
         self._safe_D = np.zeros((scenario.D, scenario.L), dtype=bool)
@@ -218,12 +239,13 @@ class PlantController:
         sc = self.sc
         self.slot: int | None = None
         self.t = 0
-        self.x_hat = self._x0[None].copy()
-        self.P = self._P0[None].copy()
-        self.R = self._R0.copy()
+        self.x_hat = self._x0.copy()  # (K,) x̂(slot)
+        self.R = self._R0.copy()  # (K, K) P = R Rᵀ
+        self.P = self._P0.copy()  # (K, K) P(slot), as given (R Rᵀ may differ by rounding)
+        self.costs = _costs(self.x_hat, self.P, self._Q)  # x̂ᵀQx̂, Tr(QP) of that prior
         self.diverged = False
-        self.u_prev = np.zeros((1, sc.N))
-        self.aoi = np.zeros((1, sc.D), dtype=np.int64)
+        self.u_prev = np.zeros(sc.N)  # u_rx(slot − 1)
+        self.aoi = np.zeros(sc.D, dtype=np.int64)
         self.D_prev: np.ndarray | None = None
         self.u_prev_tx = np.zeros(sc.N)
         self.by_fallback = False
@@ -392,8 +414,9 @@ class PlantController:
         errors = None
         # nothing is committed until finish: a step that is not finished leaves the
         # plant as it was (abandon undoes the scheduler memory and policy stream)
-        x_hat, P, u_rx, aoi, t_new = self.x_hat, self.P, self.u_prev, self.aoi, self.t
-        R, diverged = self.R, self.diverged
+        x_hat, P, R, u_rx, aoi, t_new = self.x_hat, self.P, self.R, self.u_prev, self.aoi, self.t
+        diverged = self.diverged
+        state_cost, est_cost = self.costs
         saved = None
         if self.slot is not None:
             lost = s - self.slot  # ≥ 1 slots from the last decision to this one
@@ -401,66 +424,68 @@ class PlantController:
                 received = np.zeros(sc.M, dtype=bool)
                 acked = np.zeros(sc.N, dtype=bool)
                 y = np.zeros(sc.M)
-            u1 = np.where(acked, self.u_prev_tx, 0.0)
+            u_rx = np.where(acked, self.u_prev_tx, 0.0)
+            P = None  # formed below unless the slot's kernel formed it
             try:
-                xe, R, diverged = self.filter.step(self.x_hat[0], self.R, y, received, u1)
+                if lost == 1:  # the next slot's prior with its P and costs, in one call
+                    x_hat, R, P, state_cost, est_cost, diverged = self.filter.step_prior(
+                        self.x_hat, self.R, y, received, u_rx, self._Q)
+                else:
+                    x_hat, R, diverged = self.filter.step(self.x_hat, self.R, y, received,
+                                                          u_rx)
             except Exception as e:  # the best estimate left: predict only, else the prior
                 errors = self._failed(errors, "estimator", e)
+                P = None
                 try:
-                    xe, R, diverged = self.filter.predict(self.x_hat[0], self.R, u1)
+                    x_hat, R, diverged = self.filter.predict(self.x_hat, self.R, u_rx)
                 except Exception:
-                    xe, R = self.x_hat[0], self.R
-            x_hat, u_rx = xe[None], u1[None]
-            delivered = np.concatenate([received, acked])[None]
+                    x_hat, R = self.x_hat, self.R
+            delivered = np.concatenate([received, acked])
             decider = self.decider
             if decider is not None:
                 if decider.scheduler.randomised:
                     saved = (decider, decider.scheduler.memory(0), self.rng.bit_generator.state)
                 try:
-                    decider.observe(self.D_prev[None], delivered)
+                    decider.observe(self.D_prev[None], delivered[None])
                 except Exception as e:
                     errors = self._failed(errors, "observe", e)
             aoi = aoi_next(self.aoi, delivered)
             if lost > 1:
                 missed = lost - 1
                 zero = self._zero_u
-                xe = x_hat[0]
                 try:
                     held = 0
                     # a gap of 2⁶² slots must return: at most GAP_MAX lost slots are
                     # propagated, and none once the bound has held for GAP_HELD (a
                     # saturated estimate carries no information); the rest are counted
                     for _ in range(min(missed, GAP_MAX)):
-                        xe, R, d = self.filter.predict(xe, R, zero)
+                        x_hat, R, d = self.filter.predict(x_hat, R, zero)
                         diverged |= d
                         held = held + 1 if d else 0
                         if held >= GAP_HELD:
                             break
                 except Exception as e:  # the last prior the loop reached
                     errors = self._failed(errors, "estimator", e)
-                x_hat = xe[None]
                 aoi = np.minimum(aoi + missed, AOI_MAX)
-                u_rx = zero[None]
-            P = self.filter.cov(R)[None]
+                u_rx = zero
             t_new = self.t + lost
-        # x̂ᵀQx̂ and Tr(QP) of the slot's prior (wncs.cost.cost_parts, unbatched): finite
-        # exactly when every entry of x̂ and P is (and the sums do not overflow)
-        x0 = x_hat[0]
-        state_cost = float(x0 @ sc.Q @ x0)
-        est_cost = float(np.einsum("ij,ji->", sc.Q, P[0]))
+            if P is None:
+                try:
+                    P, state_cost, est_cost = self.filter.prior(x_hat, R, self._Q)
+                except Exception as e:
+                    errors = self._failed(errors, "estimator", e)
+                    state_cost = math.nan  # the last prior, below
+        # x̂ᵀQx̂ and Tr(QP) of the slot's prior: finite exactly when every entry of x̂ and
+        # P is (and the sums do not overflow)
         if not (math.isfinite(state_cost) and math.isfinite(est_cost)):
             errors = self._failed(errors, "estimator",
                                   FloatingPointError("estimate is not finite"))
             # the last prior (finite: it passed this check)
             x_hat, P, R, diverged = self.x_hat, self.P, self.R, self.diverged
-            x0 = x_hat[0]
-            state_cost = float(x0 @ sc.Q @ x0)
-            est_cost = float(np.einsum("ij,ji->", sc.Q, P[0]))
+            state_cost, est_cost = self.costs
         t1 = time.perf_counter_ns()
-        obs = Observation(t=np.array([t_new]), x_hat=x_hat, P=P, u_prev=u_rx, csi=G[None],
-                          aoi=aoi)
-        return Opened(s, raw, req, t_recv, t1 - t0, missed, t_new, saved, obs, state_cost,
-                      est_cost, errors, diverged, R)
+        return Opened(s, raw, req, t_recv, t1 - t0, missed, t_new, saved, x_hat, P, R, u_rx,
+                      aoi, G, state_cost, est_cost, errors, diverged)
 
     def abandon(self, op: Opened) -> None:
         """Undo what :meth:`begin` did to the scheduler memory and the policy stream."""
@@ -478,18 +503,16 @@ class PlantController:
             body = self._reply(op, dec, total_ns, met)
         except Exception as e:  # the fallback's decision, else the last resort
             op.errors = self._failed(op.errors, "reply", e)
-            dec = self._fallback(op) if dec.by is not self.fallback else self._safe()
+            dec = self.fallback_decision(op) if dec.by is not self.fallback else self._safe()
             try:
                 body = self._reply(op, dec, total_ns, met)
             except Exception as e2:
                 op.errors = self._failed(op.errors, "fallback", e2)
                 dec = self._safe()
                 body = self._reply(op, dec, total_ns, met)
-        obs = op.obs
-        self.x_hat, self.P, self.u_prev, self.aoi, self.t = (
-            obs.x_hat, obs.P, obs.u_prev, obs.aoi, op.t_new)
-        if op.R is not None:
-            self.R = op.R
+        self.x_hat, self.P, self.R, self.u_prev, self.aoi, self.t = (
+            op.x_hat, op.P, op.R, op.u_rx, op.aoi, op.t_new)
+        self.costs = (op.state_cost, op.est_cost)
         if op.diverged != self.diverged:
             self.diverged = op.diverged
             self.metrics.diverged.labels(self.id).set(1.0 if op.diverged else 0.0)
@@ -538,16 +561,38 @@ class PlantController:
         first = self.policy if self.policy is not None else self.stand_in
         if first is not None and op.errors is None:
             try:
-                return self._run(first, op.obs)
+                return self._run(first, op)
             except Exception as e:  # a failing graph or policy must not stop the plant
-                if first is self.policy and isinstance(first, GCAPolicy):
-                    self.metrics.fallback_events.labels("failing").inc()
-                op.errors = self._failed(op.errors, self._stage, e)
-        return self._fallback(op)
+                self._failing_policy(op, first, self._stage, e)
+        return self.fallback_decision(op)
 
-    def _fallback(self, op: Opened) -> Decision:
+    def decide_actor(self, op: Opened, a_com, a_ctrl, policy_ns: int, kappa=None,
+                     kappa_ns: int = 0) -> Decision:
+        """The decision of slot ``op.slot`` from the actor's output for this plant, run
+        elsewhere (several plants in one run: :func:`step_batch`): a_com (M+N, L),
+        a_ctrl (N,), κ(G) when computed with the others'. Never raises: what fails is
+        answered by the fallback, as in :meth:`decide`."""
+        pol = self.policy
+        stage = "matching"
         try:
-            return self._run(self.fallback, op.obs)
+            D, u, m_ns = pol.match(a_com, a_ctrl, op.G, kappa)
+            if not math.isfinite(sum(u.tolist())):
+                stage = "policy"
+                raise FloatingPointError("gca: commands are not finite")
+            return Decision(D, u, policy_ns, m_ns + kappa_ns, pol, pol.name, False)
+        except Exception as e:
+            self._failing_policy(op, pol, stage, e)
+            return self.fallback_decision(op)
+
+    def _failing_policy(self, op: Opened, policy, stage: str, e: BaseException) -> None:
+        if policy is self.policy and isinstance(policy, GCAPolicy):
+            self.metrics.fallback_events.labels("failing").inc()
+        op.errors = self._failed(op.errors, stage, e)
+
+    def fallback_decision(self, op: Opened) -> Decision:
+        """The fallback's decision of slot ``op.slot``, else the last resort."""
+        try:
+            return self._run(self.fallback, op)
         except Exception as e:
             op.errors = self._failed(op.errors, "fallback", e)
             return self._safe()
@@ -556,32 +601,42 @@ class PlantController:
         """The last resort: nothing scheduled, no commands."""
         return Decision(self._safe_D, self._zero_u, 0, 0, None, SAFE_POLICY, True)
 
-    def _run(self, policy, obs: Observation) -> Decision:
+    def one_plant(self, policy) -> OnePlant:
+        """The one-plant decider of ``policy`` (a scheduler and controller of wncs)."""
+        entry = self._one.get(id(policy))
+        if entry is None or entry[0] is not policy:
+            entry = self._one[id(policy)] = (policy, OnePlant(policy, self.kernels))
+        return entry[1]
+
+    def _run(self, policy, op: Opened) -> Decision:
         """One policy's decision, with the stage that raised left in ``self._stage``."""
         fallback = policy is not self.policy
         if isinstance(policy, GCAPolicy):
             self._stage = "policy"
+            actor = policy.actor
             t0 = time.perf_counter_ns()
-            a_com, a_ctrl = policy.actor.run(obs)
+            a_com, a_ctrl = actor.run(op.observation())
             t1 = time.perf_counter_ns()
             self._stage = "matching"
-            D, u, m_ns = policy.match(a_com[0], a_ctrl[0], obs.csi[0])
+            kap = kappa(actor.knowledge, self.sc, op.G, self.kernels)
+            t2 = time.perf_counter_ns()
+            D, u, m_ns = policy.match(a_com[0], a_ctrl[0], op.G, kap)
             if not math.isfinite(sum(u.tolist())):  # the actor checks its outputs; so do we
                 self._stage = "policy"
                 raise FloatingPointError("gca: commands are not finite")
-            return Decision(D, u, t1 - t0, m_ns, policy, policy.name, fallback)
-        # Policy.act, split so that the scheduler (the matching) is timed apart
+            return Decision(D, u, t1 - t0, m_ns + (t2 - t1), policy, policy.name, fallback)
+        # Policy.act for one plant, split so that the scheduler (the matching) is timed apart
+        one = self.one_plant(policy)
         self._stage = "matching"
         t0 = time.perf_counter_ns()
-        D = policy.scheduler.schedule(obs)
+        D = one.schedule(op.t_new, op.x_hat, op.P, op.u_rx, op.G, op.aoi)
         t1 = time.perf_counter_ns()
         self._stage = "policy"
-        scheduled = D[:, policy.sc.M :].any(axis=2)
-        u = np.where(scheduled, policy.controller.control(obs, scheduled), 0.0)[0]
+        u = one.control(op.x_hat, D)
         if not math.isfinite(sum(u.tolist())):
             raise FloatingPointError(f"{policy.name}: commands are not finite")
         t2 = time.perf_counter_ns()
-        return Decision(D[0], u, t2 - t1, t1 - t0, policy, policy.name, fallback)
+        return Decision(D, u, t2 - t1, t1 - t0, policy, policy.name, fallback)
 
     def _adopt(self) -> None:
         """The loss rates are ready: the designed policy and fallback replace the stand-ins,
@@ -615,7 +670,7 @@ class PlantController:
 
     # ------------------------------------------------------------------ inspection
     def state(self) -> dict:
-        sched = {"aoi": self.aoi[0].tolist()}
+        sched = {"aoi": self.aoi.tolist()}
         if self.slot is None:
             active, name = self.policy or self.stand_in or self.fallback, self.answering
         else:
@@ -626,9 +681,9 @@ class PlantController:
             "plant": self.id,
             "slot": self.slot,
             "t": self.t,
-            "x_hat": self.x_hat[0].tolist(),
-            "P": self.P[0].tolist(),
-            "u_prev": self.u_prev[0].tolist(),
+            "x_hat": self.x_hat.tolist(),
+            "P": self.P.tolist(),
+            "u_prev": self.u_prev.tolist(),
             "diverged": self.diverged,
             "policy": name,
             "fallback": name != self.config.policy,
@@ -663,12 +718,12 @@ class PlantController:
             "state": {
                 "slot": self.slot,
                 "t": self.t,
-                "x_hat": self.x_hat[0].tolist(),
-                "P": self.P[0].tolist(),
+                "x_hat": self.x_hat.tolist(),
+                "P": self.P.tolist(),
                 "R": self.R.tolist(),
                 "diverged": self.diverged,
-                "u_prev": self.u_prev[0].tolist(),
-                "aoi": self.aoi[0].tolist(),
+                "u_prev": self.u_prev.tolist(),
+                "aoi": self.aoi.tolist(),
                 "channels": None if self.D_prev is None
                 else np.where(self.D_prev.any(axis=1), self.D_prev.argmax(axis=1), -1).tolist(),
                 "u_tx": self.u_prev_tx.tolist(),
@@ -692,16 +747,17 @@ class PlantController:
         sc = self.sc
         self.slot = st["slot"]
         self.t = int(st["t"])
-        self.x_hat = np.asarray(st["x_hat"], dtype=np.float64).reshape(1, sc.K)
-        self.P = np.asarray(st["P"], dtype=np.float64).reshape(1, sc.K, sc.K)
+        self.x_hat = np.asarray(st["x_hat"], dtype=np.float64).reshape(sc.K)
+        self.P = np.asarray(st["P"], dtype=np.float64).reshape(sc.K, sc.K)
+        self.costs = _costs(self.x_hat, self.P, self._Q)
         # the factor the filter carried; a file written before it was kept: from P
         R = st.get("R")
-        self.R = (self.filter.factor(self.P[0]) if R is None
+        self.R = (self.filter.factor(self.P) if R is None
                   else np.asarray(R, dtype=np.float64).reshape(sc.K, sc.K))
         self.diverged = bool(st.get("diverged", False))
         self.metrics.diverged.labels(self.id).set(1.0 if self.diverged else 0.0)
-        self.u_prev = np.asarray(st["u_prev"], dtype=np.float64).reshape(1, sc.N)
-        self.aoi = np.asarray(st["aoi"], dtype=np.int64).reshape(1, sc.D)
+        self.u_prev = np.asarray(st["u_prev"], dtype=np.float64).reshape(sc.N)
+        self.aoi = np.asarray(st["aoi"], dtype=np.int64).reshape(sc.D)
         ch = st["channels"]
         self.D_prev = None if ch is None else from_channels(np.asarray(ch), sc.L)
         self.u_prev_tx = np.asarray(st["u_tx"], dtype=np.float64).reshape(sc.N)
@@ -761,39 +817,31 @@ def step_batch(items) -> list:
         if len(members) == 1:
             alone.extend(members)
             continue
-        actor = members[0][1].policy.actor
+        ctl0 = members[0][1]
+        actor = ctl0.policy.actor
+        ops = [op for _, _, op in members]
         obs = Observation(
-            t=np.concatenate([op.obs.t for _, _, op in members]),
-            x_hat=np.concatenate([op.obs.x_hat for _, _, op in members]),
-            P=np.concatenate([op.obs.P for _, _, op in members]),
-            u_prev=np.concatenate([op.obs.u_prev for _, _, op in members]),
-            csi=np.concatenate([op.obs.csi for _, _, op in members]),
-            aoi=np.concatenate([op.obs.aoi for _, _, op in members]),
+            t=np.array([op.t_new for op in ops]),
+            x_hat=np.stack([op.x_hat for op in ops]),
+            P=np.stack([op.P for op in ops]),
+            u_prev=np.stack([op.u_rx for op in ops]),
+            csi=np.stack([op.G for op in ops]),
+            aoi=np.stack([op.aoi for op in ops]),
         )
         t0 = time.perf_counter_ns()
         try:
             a_com, a_ctrl = actor.run(obs)
             t1 = time.perf_counter_ns()
-            kappa = knowledge(actor.knowledge, actor.sc, obs.csi)  # κ(G) of all at once
+            # κ(G) of each plant as one plant's step takes it (the same kernel)
+            kap = [kappa(actor.knowledge, actor.sc, op.G, ctl0.kernels) for op in ops]
         except Exception:  # decide one by one: a failing plant falls back, the rest go on
             alone.extend(members)
             continue
         # each plant's matching time carries its share of the batch's κ(G)
         p_ns, k_ns = t1 - t0, (time.perf_counter_ns() - t1) // len(members)
         for k, (i, ctl, op) in enumerate(members):
-            pol = ctl.policy
-            stage = "matching"
-            try:
-                D, u, m_ns = pol.match(a_com[k], a_ctrl[k], op.obs.csi[0], kappa[k])
-                if not math.isfinite(sum(u.tolist())):
-                    stage = "policy"
-                    raise FloatingPointError("gca: commands are not finite")
-                dec = Decision(D, u, p_ns, m_ns + k_ns, pol, pol.name, False)
-            except Exception as e:
-                ctl.metrics.fallback_events.labels("failing").inc()
-                op.errors = ctl._failed(op.errors, stage, e)
-                dec = ctl._fallback(op)
-            decided.append((i, ctl, op, dec))
+            decided.append((i, ctl, op, ctl.decide_actor(op, a_com[k], a_ctrl[k], p_ns,
+                                                         kap[k], k_ns)))
     for i, ctl, op in alone:
         decided.append((i, ctl, op, ctl.decide(op)))
     for i, ctl, op, dec in decided:
@@ -811,12 +859,41 @@ def step_batch(items) -> list:
     return results
 
 
+def warm_kernels() -> dict:
+    """Compile (or load from their cache) the slot kernels of :mod:`wncs.kernels`, once a
+    process, before the first plant is built: nothing is compiled on a slot path.
+
+    ``WNCS_KERNELS=numpy`` runs the numpy references instead; ``WNCS_KERNEL_CACHE`` names
+    the cache directory (default :data:`wncs.kernels.DEFAULT_CACHE`, beside the package:
+    the image fills it at build time). A cache that is missing, stale or read-only never
+    fails the start: the kernels are compiled in memory. Returns
+    :func:`wncs.kernels.status`."""
+    first = not wncs.kernels.warmed()
+    mode = os.environ.get("WNCS_KERNELS", "numba").strip().lower()
+    cache = os.environ.get("WNCS_KERNEL_CACHE") or wncs.kernels.DEFAULT_CACHE
+    t0 = time.perf_counter()
+    wncs.kernels.warm(cache, enabled=mode != "numpy")
+    st = wncs.kernels.status()
+    if first:
+        if st["kernels"] == "numba":
+            log.info("slot kernels: numba, %s in %.1f s%s", "loaded from the cache"
+                     if st["source"] == "cache" else "compiled", time.perf_counter() - t0,
+                     f" ({st['reason']})" if st["reason"] else "")
+        else:
+            log.warning("slot kernels: the numpy references (%s)", st["reason"])
+    return st
+
+
 class Plants:
-    """The plants of one process, by id; builds controllers from a :class:`PlantConfig`."""
+    """The plants of one process, by id; builds controllers from a :class:`PlantConfig`.
+
+    Building it warms the slot kernels (:func:`warm_kernels`)."""
 
     def __init__(self, *, scenarios_dir: Path, models_dir: Path, model_default: str,
                  loss_rates_file: str, models: ModelStore, metrics: Metrics,
                  slot_ms: float | None = None, calibrator: Calibrator | None = None):
+        warm_kernels()
+        self.kernels = wncs.kernels.compiled()  # None: the numpy references (and for a test)
         self.scenarios_dir = Path(scenarios_dir)
         self.models_dir = Path(models_dir)
         self.model_default = model_default
@@ -932,7 +1009,8 @@ class Plants:
         slot_ms = config.slot_ms or self.slot_ms or sc.slot_ms
         return PlantController(plant_id, config, sc, policy=policy, model=model,
                                slot_ms=slot_ms, metrics=self.metrics, fallback=fallback,
-                               stand_in=stand_in, pending=pending, loss_rates=status)
+                               stand_in=stand_in, pending=pending, loss_rates=status,
+                               kernels=self.kernels)
 
     def _fallback(self, sc: Scenario, name: str, rates: dict, designed: bool):
         key = (sc.content_hash(), name, designed)

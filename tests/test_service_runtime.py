@@ -282,9 +282,11 @@ def _inject(monkeypatch, ctl, stage):
     gca = isinstance(pol, GCAPolicy)
     if stage == "estimator":
         monkeypatch.setattr(ctl.filter, "step", _raise)
+        monkeypatch.setattr(ctl.filter, "step_prior", _raise)
         return {"estimator"}
     if stage == "estimator+predict":
         monkeypatch.setattr(ctl.filter, "step", _raise)
+        monkeypatch.setattr(ctl.filter, "step_prior", _raise)
         monkeypatch.setattr(ctl.filter, "predict", _raise)
         return {"estimator"}
     if stage == "observe":
@@ -295,25 +297,25 @@ def _inject(monkeypatch, ctl, stage):
         one[M, 0] = True  # actuator 0 on channel 0: its command goes out
         if gca:
             monkeypatch.setattr(pol, "match", lambda *a: (one, np.full(N, np.nan), 0))
-        else:
-            monkeypatch.setattr(pol.scheduler, "schedule", lambda obs: one[None])
-            monkeypatch.setattr(pol.controller, "control",
-                                lambda obs, mask: np.full(mask.shape, np.inf))
+        else:  # the slot path's decider of the policy (wncs.slot.OnePlant)
+            monkeypatch.setattr(ctl.one_plant(pol), "schedule", lambda *a: one)
+            monkeypatch.setattr(ctl.one_plant(pol), "control",
+                                lambda x_hat, D: np.full(N, np.inf))
         return {"policy"}
     if stage in ("policy", "fallback"):
         if gca:
             monkeypatch.setattr(pol.actor, "run", _raise)
         else:
-            monkeypatch.setattr(pol.controller, "control", _raise)
+            monkeypatch.setattr(ctl.one_plant(pol), "control", _raise)
         if stage == "fallback":
-            monkeypatch.setattr(ctl.fallback.scheduler, "schedule", _raise)
+            monkeypatch.setattr(ctl.one_plant(ctl.fallback), "schedule", _raise)
             return {"policy", "fallback"}
         return {"policy"}
     if stage == "matching":
         if gca:
             monkeypatch.setattr(pol, "match", _raise)
         else:
-            monkeypatch.setattr(pol.scheduler, "schedule", _raise)
+            monkeypatch.setattr(ctl.one_plant(pol), "schedule", _raise)
         return {"matching"}
     if stage == "reply":
         import service.controller as controller
@@ -367,7 +369,7 @@ def test_a_stage_that_raises_is_answered_and_the_next_slot_steps(registry, monke
     for s in range(3):
         (body, _), _ = step_(ctl, s, batched)
         reps[ctl] = json.loads(body)
-    before = ctl.x_hat[0].copy(), ctl.R.copy(), ctl.u_prev_tx.copy()
+    before = ctl.x_hat.copy(), ctl.R.copy(), ctl.u_prev_tx.copy()
     acked_prev = ctl.D_prev.copy()
     expect = _inject(monkeypatch, ctl, stage)
     (body, stepped), (req, raw) = step_(ctl, 3, batched)
@@ -386,18 +388,18 @@ def test_a_stage_that_raises_is_answered_and_the_next_slot_steps(registry, monke
     ref = type(ctl.filter)(SC.A, SC.B, SC.C, SC.V, SC.W)
     if stage == "estimator":
         want = ref.predict(x_prev, R_prev, u1)
-        np.testing.assert_allclose(ctl.x_hat[0], want[0], rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(ctl.P[0], ref.cov(want[1]), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(ctl.x_hat, want[0], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(ctl.P, ref.cov(want[1]), rtol=1e-12, atol=1e-12)
     elif stage == "estimator+predict":
-        np.testing.assert_array_equal(ctl.x_hat[0], x_prev)
-        np.testing.assert_allclose(ctl.P[0], P_prev, rtol=1e-14, atol=0)
+        np.testing.assert_array_equal(ctl.x_hat, x_prev)
+        np.testing.assert_allclose(ctl.P, P_prev, rtol=1e-14, atol=0)
     else:
         y = np.zeros(M)
         received = np.zeros(M, dtype=bool)
         for m in req.measurements:
             y[m.sensor], received[m.sensor] = m.value, True
         want = ref.step(x_prev, R_prev, y, received, u1)
-        np.testing.assert_allclose(ctl.x_hat[0], want[0], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(ctl.x_hat, want[0], rtol=1e-12, atol=1e-12)
     assert acked_prev.shape == (D, L)
     assert set(_errors(registry, pid)) == expect
     assert all(v == 1.0 for v in _errors(registry, pid).values())
@@ -426,7 +428,7 @@ def test_a_run_of_failures_is_logged_once(registry, monkeypatch, caplog):
     failing = {2, 3, 4, 5, 8}
     for s in range(9 + RUN_ENDS_AFTER + 1):
         if s in failing:
-            monkeypatch.setattr(ctl.policy.controller, "control", _raise)
+            monkeypatch.setattr(ctl.one_plant(ctl.policy), "control", _raise)
         with caplog.at_level("WARNING", logger="service.controller"):
             req, raw = _body(s, rng, rep)
             rep = json.loads(ctl.step(req, raw)[0])
@@ -445,6 +447,7 @@ def test_bad_input_and_conflicts_stay_refused_while_a_stage_fails(registry, monk
     req, raw = _body(0, rng, None)
     rep = json.loads(ctl.step(req, raw)[0])
     monkeypatch.setattr(ctl.filter, "step", _raise)
+    monkeypatch.setattr(ctl.filter, "step_prior", _raise)
     before = json.dumps(ctl.state())
     bad = StepRequest.model_validate({"slot": 1, "csi": csi_rows(rng, D, L), "acks": [N]})
     with pytest.raises(BadInputError):

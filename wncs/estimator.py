@@ -21,6 +21,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import lapack
 
+from .kernels import OK as _KERNEL_OK
+from .kernels import REDO as _KERNEL_REDO
+
 #: Bound on the eigenvalues of P (the singular values of R are held at ≤ √P_MAX = 1e12).
 #: Normal evaluation episodes stay below Tr(P) = 1e10 (docs/model.md, "Estimator
 #: numerics"); float32 ends at 3.4e38.
@@ -297,13 +300,14 @@ def _solve_lower(L, e):
 
 
 class _Rows:
-    """What a set of received rows needs, made once per set: the rows r, C_r, the stack
-    [C_r; A] and V_rr^½ (lower)."""
+    """What a set of received rows needs, made once per set: the rows r (int64), C_r, the
+    stack [C_r; A] and V_rr^½ (lower, C-contiguous)."""
 
     __slots__ = ("r", "m", "Cr", "CA", "Lv")
 
     def __init__(self, r, CA, Lv):
-        self.r, self.m, self.CA, self.Lv = r, r.size, CA, Lv
+        self.r, self.m, self.CA = np.ascontiguousarray(r, dtype=np.int64), r.size, CA
+        self.Lv = np.ascontiguousarray(Lv, dtype=np.float64)
         self.Cr = CA[: r.size]
 
 
@@ -342,6 +346,11 @@ class LoopFilter:
     256 most recent sets). One instance per loop: the QR works in buffers of the
     instance, so an instance must not be stepped from two threads at once.
 
+    With ``kernels`` (:func:`wncs.kernels.compiled`) a slot runs the compiled
+    :func:`wncs.kernels.sqrt_slot` (the same factorisation by Householder reflections in
+    plain loops) and only the bounds, when they act, run here; without, LAPACK's QR.
+    The two agree to rounding (tests/test_kernels.py).
+
     Parameters
     ----------
     A : ndarray (K, K)
@@ -351,16 +360,24 @@ class LoopFilter:
         Positive definite.
     W : ndarray (K, K)
         Positive semi-definite.
+    kernels : wncs.kernels.Compiled, optional
     """
 
     _MAX_SETS = 256
 
-    def __init__(self, A, B, C, V, W):
+    def __init__(self, A, B, C, V, W, kernels=None):
         self.A, self.B, self.C, self.V, self.W = (
             np.ascontiguousarray(a, dtype=np.float64) for a in (A, B, C, V, W))
         K, M = self.A.shape[0], self.C.shape[0]
         self.K = K
-        self.Lw = factor(self.W)  # W^½, lower
+        self.Lw = np.ascontiguousarray(factor(self.W))  # W^½, lower
+        self.kernels = kernels
+        # the kernel's work arrays (Zᵀ and a vector) and what a prediction passes for y, Q
+        self._T = np.zeros((M + 2 * K, M + K))
+        self._wv = np.zeros(M + K)
+        self._y0 = np.zeros(M)
+        self._Q0 = np.zeros((K, K))
+        self._costs = np.zeros(2)
         diagonal = np.array_equal(self.V, np.diag(np.diagonal(self.V)))
         self._sqrt_v = np.sqrt(np.clip(np.diagonal(self.V), 0.0, None)) if diagonal else None
         self._tri = np.tri(K)
@@ -420,6 +437,9 @@ class LoopFilter:
         return self._slot(self._rows(received), x_hat, R, y, received, u_rx)
 
     def _slot(self, rows, x_hat, R, y, received, u_rx):
+        if self.kernels is not None:
+            x, R, _, _, _, diverged = self._slot_kernel(rows, x_hat, R, y, received, u_rx, None)
+            return x, R, diverged
         m = rows.m
         n = m + self.K
         Z = self._work[m]
@@ -443,6 +463,65 @@ class LoopFilter:
         if info == 0 and xx < _FAR and rr < _FAR:  # beyond a bound, but no overflow
             return _bound_estimate(x_next, R_next)
         return self._bounded(x_hat, R, y, received, u_rx, predict=True)
+
+    def step_prior(self, x_hat, R, y, received, u_rx, Q):
+        """:meth:`step`, and the next slot's P = R Rᵀ and its costs x̂ᵀQx̂, Tr(QP).
+
+        Returns
+        -------
+        x_next : ndarray (K,)
+        R_next, P_next : ndarray (K, K)
+        state_cost, estimation_cost : float
+        diverged : bool
+        """
+        rows = self._rows(received)
+        if self.kernels is not None:
+            return self._slot_kernel(rows, x_hat, R, y, received, u_rx, Q)
+        x, R, diverged = self._slot(rows, x_hat, R, y, received, u_rx)
+        return (x, R, *self.prior(x, R, Q), diverged)
+
+    def prior(self, x_hat, R, Q):
+        """P = R Rᵀ and the costs of the prior (x̂, P): (P (K, K), x̂ᵀQx̂, Tr(QP))."""
+        if self.kernels is not None:
+            P, c = np.empty((self.K, self.K)), self._costs
+            f = np.ascontiguousarray
+            self.kernels.cov_costs(f(R, dtype=np.float64), f(x_hat, dtype=np.float64),
+                                   f(Q, dtype=np.float64), P, c)
+            return P, float(c[0]), float(c[1])
+        P = self.cov(R)
+        # wncs.cost.cost_parts, unbatched: finite exactly when every entry of x̂ and P is
+        # (and the sums do not overflow)
+        return P, float(x_hat @ Q @ x_hat), float(np.einsum("ij,ji->", Q, P))
+
+    def _slot_kernel(self, rows, x_hat, R, y, received, u_rx, Q):
+        """:meth:`_slot` on the compiled kernel: (x, R, P, state, estimation, diverged),
+        P and the costs None when ``Q`` is None (not formed then)."""
+        K = self.K
+        y = self._y0 if y is None else y
+        with_prior = Q is not None
+        Q = Q if with_prior else self._Q0
+        x, Rn, P, costs = np.empty(K), np.empty((K, K)), np.empty((K, K)), self._costs
+        args = [self._T, self._wv, rows.m, K, rows.Lv, self.C, rows.r, R, self.A, self.Lw,
+                x_hat, self.B, u_rx, y, Q, x, Rn, P, costs]
+        try:
+            status = self.kernels.sqrt_slot(*args)
+        except TypeError:  # an input that is not C-contiguous float64 (the slot path's are)
+            c = np.ascontiguousarray
+            x_hat, R, u_rx, y, Q = (c(a, dtype=np.float64) for a in (x_hat, R, u_rx, y, Q))
+            args[7], args[10], args[12], args[13], args[14] = R, x_hat, u_rx, y, Q
+            status = self.kernels.sqrt_slot(*args)
+        if status == _KERNEL_OK:
+            diverged = False
+        elif status == _KERNEL_REDO:
+            x, Rn, diverged = self._bounded(x_hat, R, y, received, u_rx, predict=True)
+        else:
+            x, Rn, diverged = _bound_estimate(x, Rn)
+        if not with_prior:
+            return x, Rn, None, None, None, diverged
+        if status != _KERNEL_OK:
+            P, s, e = self.prior(x, Rn, Q)
+            return x, Rn, P, s, e, diverged
+        return x, Rn, P, float(costs[0]), float(costs[1]), diverged
 
     def update(self, x_hat, R, y, received):
         """Measurement update on the received rows; no row received: (x̂, R) unchanged.
