@@ -31,6 +31,13 @@ info:
     `duplicate`, `malformed`, `unscheduled`, `unknown_plant`, `overflow`); none is
     fatal. Floats in JSON are written so that they read back exactly (Python's `repr`);
     in the binary layouts they are IEEE 754 float64.
+
+    Scale-out (docs/service.md, Scale-out): instances that share the plants announce
+    them on the `wncs/@…` keys (verbatim chunks, which no wildcard of the plants' keys
+    matches), replicate each plant's snapshot to a standby, and stamp every reply,
+    downlink frame and actuator command with the plant's `epoch`, raised by every
+    takeover; actuators apply only the commands of the highest epoch they have seen. A
+    service that is not sharded sends no epoch (epoch 0) and uses none of these keys.
 defaultContentType: application/json
 
 servers:
@@ -152,6 +159,57 @@ channels:
       error:
         $ref: '#/components/messages/stepError'
 
+  ownerToken:
+    address: wncs/@owner/{plant}/{instance}/{epoch}
+    title: A plant's owner (scale-out, liveliness token)
+    description: |
+      A zenoh liveliness token (no payload) that instance `instance` declares for each
+      plant it serves, at the plant's epoch; it goes when the plant is deleted or served
+      elsewhere, when the instance stops, and by zenoh when its session ends (a killed
+      or partitioned instance). Every instance follows the tokens (a liveliness
+      subscriber with history): the owner of a plant is the holder of the highest epoch.
+    parameters:
+      plant:
+        $ref: '#/components/parameters/plant'
+      instance:
+        $ref: '#/components/parameters/instance'
+      epoch:
+        description: The plant's epoch on that instance, an integer ≥ 0.
+    messages:
+      token:
+        $ref: '#/components/messages/livelinessToken'
+  instance:
+    address: wncs/@instance/{instance}
+    title: An instance (scale-out, liveliness token and queryable)
+    description: |
+      Each instance declares this liveliness token for itself and answers queries on the
+      key with `{"instance", "url", "rule"}`: its name, its HTTP address and the
+      fingerprint of its sharding rule.
+    parameters:
+      instance:
+        $ref: '#/components/parameters/instance'
+    messages:
+      token:
+        $ref: '#/components/messages/livelinessToken'
+      info:
+        $ref: '#/components/messages/instanceInfo'
+  stateReplica:
+    address: wncs/@state/{instance}/{plant}
+    title: A plant's replicated snapshot (scale-out)
+    description: |
+      The owner `instance` puts the plant's snapshot here every `state.every` stepped
+      slots and after create and reset (what it writes to its state directory, with
+      `epoch` and `owner`); the instances that stand by for it (`--standby-for`) keep
+      the latest one. A zenoh delete on the key: the plant was deleted.
+    parameters:
+      instance:
+        $ref: '#/components/parameters/instance'
+      plant:
+        $ref: '#/components/parameters/plant'
+    messages:
+      snapshot:
+        $ref: '#/components/messages/plantSnapshot'
+
 operations:
   receiveCsi:
     action: receive
@@ -201,10 +259,43 @@ operations:
         - $ref: '#/channels/step/messages/replyBinary'
         - $ref: '#/channels/step/messages/error'
 
+  announcePlant:
+    action: send
+    channel:
+      $ref: '#/channels/ownerToken'
+    summary: Declare the token of a plant this instance serves.
+  followPlants:
+    action: receive
+    channel:
+      $ref: '#/channels/ownerToken'
+    summary: Follow the other instances' tokens (redirects, takeovers, stepping down).
+  announceInstance:
+    action: send
+    channel:
+      $ref: '#/channels/instance'
+    summary: Declare this instance and answer queries for its address.
+  askInstances:
+    action: receive
+    channel:
+      $ref: '#/channels/instance'
+    summary: Ask the other instances their addresses and rules.
+  replicateState:
+    action: send
+    channel:
+      $ref: '#/channels/stateReplica'
+    summary: Put a plant's snapshot for its standby.
+  standBy:
+    action: receive
+    channel:
+      $ref: '#/channels/stateReplica'
+    summary: Keep the latest snapshot of each plant of the instances this one stands by for.
+
 components:
   parameters:
     plant:
       description: The plant's id (`PUT /v1/plants/{plant_id}`; `default` for `POST /step`).
+    instance:
+      description: An instance's name (`cluster.instance`, `--instance`).
 
   securitySchemes:
     userPassword:
@@ -215,6 +306,19 @@ components:
       description: zenoh TLS with client certificates (`WNCS_ZENOH__MTLS`); the access control's subjects are user names or certificate common names.
 
   messages:
+    livelinessToken:
+      name: livelinessToken
+      title: A zenoh liveliness token (no payload)
+    instanceInfo:
+      name: instanceInfo
+      contentType: application/json
+      payload:
+        $ref: '#/components/schemas/InstanceInfo'
+    plantSnapshot:
+      name: plantSnapshot
+      contentType: application/json
+      payload:
+        $ref: '#/components/schemas/PlantSnapshot'
     csi:
       name: csi
       contentType: application/json
@@ -291,7 +395,9 @@ components:
         `channels` holds `sensor_channels` then `actuator_channels`, −1 for null. The
         commands are one per actuator with a channel, in actuator order: `u[i]` is the
         command of the i-th actuator whose channel is not −1 (C of them). `policy` is
-        UTF-8.
+        UTF-8. A sharded service sends the plant's epoch in the message's zenoh
+        attachment, in decimal ASCII (the layout has no field for it); no attachment is
+        epoch 0.
       payload:
         type: string
         format: binary
@@ -369,6 +475,44 @@ components:
         u:
           type: number
           description: The input to apply.
+        epoch:
+          type: integer
+          minimum: 0
+          description: The plant's epoch (a sharded service only; none is epoch 0). An
+            actuator applies only the commands of the highest epoch it has seen.
+    InstanceInfo:
+      type: object
+      required: [instance, url, rule]
+      properties:
+        instance:
+          type: string
+        url:
+          type: string
+          description: The instance's HTTP address.
+        rule:
+          type: string
+          description: The first 16 hex digits of SHA-256 over the sorted instance names and assignments.
+    PlantSnapshot:
+      type: object
+      required: [version, plant, config, scenario_hash, state, epoch, owner]
+      description: The state file of the plant (docs/service.md, State across restarts).
+      properties:
+        version:
+          type: integer
+        plant:
+          type: string
+        config:
+          $ref: 'openapi.json#/components/schemas/PlantConfig'
+        scenario_hash:
+          type: string
+        state:
+          type: object
+          description: Slot, t, x̂, P and its factor, u_prev, AoI, the last schedule, request and reply, the policy stream and the scheduler memory.
+        epoch:
+          type: integer
+          minimum: 0
+        owner:
+          type: string
     StepError:
       type: object
       additionalProperties: false

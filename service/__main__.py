@@ -67,6 +67,9 @@ def parse_args(argv=None) -> dict:
     c.add_argument("--assign", action="append", metavar="PLANT=INSTANCE",
                    help="serve PLANT on INSTANCE, whatever the hash rule says (repeatable)")
     c.add_argument("--url", help="this instance's HTTP address as the others reach it")
+    c.add_argument("--standby-for", metavar="INSTANCE[,INSTANCE]", help="stand by for these "
+                   "instances' plants: keep their snapshots, take a plant over when its "
+                   "owner's token vanishes")
     c.add_argument("--workers", type=int, default=1, metavar="N",
                    help="run N instances on this machine under one zenoh router, HTTP on "
                    "--port, --port + 1, ...")
@@ -95,6 +98,8 @@ def parse_args(argv=None) -> dict:
                   "tls_ca": a.zenoh_ca, "tls_cert": a.zenoh_cert, "tls_key": a.zenoh_key,
                   "mtls": a.zenoh_mtls, "acl": a.zenoh_acl, "insecure": a.zenoh_insecure},
         "cluster": {"instance": a.instance, "assign": assign, "url": a.url,
+                    "standby_for": None if a.standby_for is None else
+                    [x.strip() for x in a.standby_for.split(",") if x.strip()],
                     "instances": None if a.instances is None else
                     [x.strip() for x in a.instances.split(",") if x.strip()]},
     }

@@ -59,6 +59,7 @@ def build_services(settings: Settings) -> Services:
     svc.batcher = step.StepBatcher(svc)
     if settings.state.dir is not None:
         svc.store = StateStore(settings.state.dir, settings.state.every, metrics)
+        svc.store.annotate = cluster.annotate  # sharded: the epoch and owner go with it
         _restore(svc, default)
     st = None if default is None else default.model
     svc.info["model"] = (
@@ -70,13 +71,15 @@ def build_services(settings: Settings) -> Services:
 def _restore(svc: Services, default) -> None:
     for snap in svc.store.load_all():
         plant_id = snap["plant"]
-        if not svc.cluster.owns(plant_id):
-            log.info("state of plant %s left to instance %s (the sharding rule)", plant_id,
-                     svc.cluster.rule_owner(plant_id))
+        owner = snap.get("owner")  # sharded: who wrote it (a takeover's owner included)
+        if svc.cluster.sharded and (owner not in (None, svc.cluster.name) or (
+                owner is None and not svc.cluster.owns(plant_id))):
+            log.info("state of plant %s left to instance %s", plant_id,
+                     owner or svc.cluster.rule_owner(plant_id))
             continue
         try:
             cfg = PlantConfig.model_validate(snap["config"])
-            if plant_id == "default":
+            if plant_id == "default" and default is not None:
                 # the operator's settings choose the default plant; its state is kept
                 # only when it is the same plant
                 if (cfg.scenario, cfg.policy, cfg.seed) != (
@@ -93,6 +96,8 @@ def _restore(svc: Services, default) -> None:
                             plant_id)
                 continue
             ctl.restore(snap)
+            if svc.cluster.sharded:
+                svc.cluster.epochs[plant_id] = int(snap.get("epoch", 0))
             log.info("restored plant %s at slot %s", plant_id, ctl.slot)
         except (BadInputError, KeyError, TypeError, ValueError) as e:
             log.error("cannot restore plant %s: %s", plant_id, e)

@@ -9,14 +9,25 @@ only the plants that it gains or had. With no ``cluster.instances`` the one inst
 owns every plant and nothing here touches zenoh.
 
 Discovery is zenoh's: an instance declares the liveliness token
-``wncs/@owner/{plant}/{instance}`` for each plant it serves and
+``wncs/@owner/{plant}/{instance}/{epoch}`` for each plant it serves and
 ``wncs/@instance/{instance}`` for itself, and answers the query
 ``wncs/@instance/{instance}`` with its HTTP address. ``@owner`` and ``@instance`` are
 verbatim chunks: no wildcard matches them (``wncs/**`` does not), so the plants' key
 space, its subscribers and ACL rules never see these keys, and the keys must be named
 as they are. :class:`Cluster` keeps the view from a liveliness subscriber (its callback
 only updates a dict) and :class:`ClusterRedirect` answers 307 for a plant that another
-instance holds. Imports nothing of the simulator.
+instance holds.
+
+Fenced failover: an instance named in another's ``cluster.standby_for`` keeps the latest
+snapshot of each of that instance's plants, which the owner publishes on
+``wncs/@state/{owner}/{plant}`` every ``state.every`` stepped slots (the snapshot of
+:mod:`service.persistence`, with its ``epoch`` and ``owner``; a zenoh delete when the plant
+is deleted). When the owner's token of a plant vanishes, :attr:`Cluster.on_lost` is called
+on the event loop and the front takes the plant over from the snapshot at the snapshot's
+epoch + 1. An owner that sees a token of a higher epoch for one of its plants (or of the
+same epoch from an instance of a smaller name) is superseded (:attr:`Cluster.on_superseded`)
+and steps down. Replies and commands carry the epoch (:meth:`Cluster.stamp`); unsharded,
+nothing carries one. Imports nothing of the simulator.
 """
 
 from __future__ import annotations
@@ -34,8 +45,10 @@ from .schemas import PLANT_ID
 
 log = logging.getLogger("service.cluster")
 
-OWNER_KEY = "wncs/@owner/{plant}/{instance}"
+OWNER_KEY = "wncs/@owner/{plant}/{instance}/{epoch}"
 INSTANCE_KEY = "wncs/@instance/{instance}"
+STATE_KEY = "wncs/@state/{instance}/{plant}"
+CLUSTER_KEYS = (OWNER_KEY, INSTANCE_KEY, STATE_KEY)  # in openapi/asyncapi.yaml, both ways
 _PLANT = re.compile(PLANT_ID)
 
 
@@ -78,12 +91,23 @@ class Cluster:
             raise ClusterError("WNCS_CLUSTER__INSTANCES shards the plants over zenoh, which "
                                "is off: join the instances' network with --connect (a router) "
                                "or --listen (WNCS_ZENOH__ENABLED)")
+        self.standby_for = frozenset(c.standby_for)
+        self.every = settings.state.every
         self._lock = threading.Lock()
-        self._held: dict[str, set[str]] = {}  # plant -> instances with its token (not this one)
+        # plant -> {instance: epoch} of the tokens the other instances declare
+        self._held: dict[str, dict[str, int]] = {}
         self._urls: dict[str, str] = {self.name: self.url}
-        self._tokens: dict[str, object] = {}
+        self._tokens: dict[str, tuple[int, object]] = {}  # plant -> (epoch, token)
+        self.epochs: dict[str, int] = {}  # the epoch of each plant this instance serves
+        self._replicas: dict[str, bytes] = {}  # plant -> latest snapshot (standby), _lock
+        self._since: dict[str, int] = {}
+        self._pubs: dict[str, object] = {}
         self._decl: list = []
         self._session = None
+        self._loop = None
+        # called on the event loop with the plant's id (set by the zenoh front)
+        self.on_lost = None  # the owner of a plant this instance stands by for went
+        self.on_superseded = None  # another instance serves one of ours at a higher epoch
         # what every instance of one cluster must agree on, compared at start
         self.rule = hashlib.sha256(json.dumps(
             {"instances": sorted(self.instances), "assign": sorted(self.assign.items())}
@@ -98,13 +122,14 @@ class Cluster:
         return not self.sharded or self.rule_owner(plant_id) == self.name
 
     # ------------------------------------------------------------------ zenoh
-    def start(self, session) -> None:
+    def start(self, session, loop=None) -> None:
         """Announce this instance and follow the others' plant tokens (sharded only).
 
         Refuses (:class:`ClusterError`) when an instance of the same name already answers
         on the network, or one that shards by other instances or assignments: either
         would put a plant on two instances, or send its requests back and forth."""
         self._session = session
+        self._loop = loop
         for info in self._infos(INSTANCE_KEY.format(instance="*")):
             if info["instance"] == self.name:
                 raise ClusterError(f"an instance named {self.name} already answers on the "
@@ -116,35 +141,146 @@ class Cluster:
                                    "the same WNCS_CLUSTER__INSTANCES and WNCS_CLUSTER__ASSIGN")
         live = session.liveliness()
         key = INSTANCE_KEY.format(instance=self.name)
+        owners = OWNER_KEY.format(plant="*", instance="*", epoch="*")
+        # the tokens already out, before this instance claims anything: a plant that
+        # another instance took over while this one was away is not claimed again
+        for reply in live.get(owners, timeout=1.0):
+            if reply.ok is not None:
+                self._token(str(reply.ok.key_expr), True, notify=False)
         self._decl = [
             session.declare_queryable(key, self._on_info),
-            live.declare_subscriber(OWNER_KEY.format(plant="*", instance="*"), self._on_token,
-                                    history=True),
+            live.declare_subscriber(owners, self._on_token, history=True),
+            *[session.declare_subscriber(STATE_KEY.format(instance=i, plant="*"),
+                                         self._on_replica) for i in sorted(self.standby_for)],
             live.declare_token(key),
         ]
 
     def stop(self) -> None:
-        for d in [*self._tokens.values(), *reversed(self._decl)]:
+        for d in [*(t for _, t in self._tokens.values()), *self._pubs.values(),
+                  *reversed(self._decl)]:
             try:
                 d.undeclare()
             except Exception:  # already gone with the session
                 pass
-        self._tokens, self._decl, self._session = {}, [], None
+        self._tokens, self._pubs, self._decl, self._session = {}, {}, [], None
 
-    def claim(self, plant_id: str) -> None:
-        """Declare this instance the owner of ``plant_id`` (idempotent)."""
-        if self._session is None or plant_id in self._tokens:
+    def claim(self, plant_id: str, epoch: int | None = None) -> None:
+        """Declare this instance the owner of ``plant_id`` at ``epoch`` (default: the one
+        it has; idempotent)."""
+        if self._session is None:
             return
-        key = OWNER_KEY.format(plant=plant_id, instance=self.name)
-        self._tokens[plant_id] = self._session.liveliness().declare_token(key)
+        epoch = self.epochs.get(plant_id, 0) if epoch is None else epoch
+        old = self._tokens.get(plant_id)
+        self.epochs[plant_id] = epoch
+        if old is not None and old[0] == epoch:
+            return
+        key = OWNER_KEY.format(plant=plant_id, instance=self.name, epoch=epoch)
+        self._tokens[plant_id] = (epoch, self._session.liveliness().declare_token(key))
+        if old is not None:
+            _undeclare(old[1])
 
     def release(self, plant_id: str) -> None:
-        tok = self._tokens.pop(plant_id, None)
-        if tok is not None:
+        """No longer announce ``plant_id`` (deleted, or served by another instance now)."""
+        old = self._tokens.pop(plant_id, None)
+        self.epochs.pop(plant_id, None)
+        self._since.pop(plant_id, None)
+        pub = self._pubs.pop(plant_id, None)
+        if pub is not None:
+            _undeclare(pub)
+        if old is not None:
+            _undeclare(old[1])
+
+    def retire(self, plant_id: str) -> None:
+        """A deleted plant: its standby drops its snapshot (a zenoh delete on its state
+        key, before the token goes, so that the token's end is not read as a failure)."""
+        if self._session is not None and self.sharded:
             try:
-                tok.undeclare()
+                self._session.delete(STATE_KEY.format(instance=self.name, plant=plant_id))
             except Exception:  # the session may be closing
                 pass
+        self.release(plant_id)
+
+    # ------------------------------------------------------------------ failover
+    def replicate(self, ctl, now: bool = False) -> None:
+        """Called after every stepped slot of a plant this instance serves (``now``: after
+        create and reset): every ``state.every`` slots its snapshot goes to its standby."""
+        if self._session is None or not self.sharded:
+            return
+        n = self._since.get(ctl.id, 0) + 1
+        if n < self.every and not now:
+            self._since[ctl.id] = n
+            return
+        self._since[ctl.id] = 0
+        try:
+            snap = self.annotate(ctl.snapshot())
+            pub = self._pubs.get(ctl.id)
+            if pub is None:
+                pub = self._pubs[ctl.id] = self._session.declare_publisher(
+                    STATE_KEY.format(instance=self.name, plant=ctl.id))
+            pub.put(json.dumps(snap).encode())
+        except Exception:  # a snapshot not sent must not cost the slot's reply
+            log.exception("cannot replicate the state of plant %s", ctl.id)
+
+    def annotate(self, snap: dict) -> dict:
+        """A snapshot with this instance's epoch of its plant and its name (sharded)."""
+        if self.sharded:
+            snap["epoch"] = self.epochs.get(snap.get("plant"), 0)
+            snap["owner"] = self.name
+        return snap
+
+    def stamp(self, plant_id: str, body: bytes) -> bytes:
+        """A reply (compact JSON, as the controller writes it) with the plant's epoch;
+        unsharded, the reply as it is."""
+        if not self.sharded:
+            return body
+        return b'%s,"epoch":%d}' % (body[:-1], self.epochs.get(plant_id, 0))
+
+    def replica(self, plant_id: str) -> dict | None:
+        """The latest snapshot of ``plant_id`` this standby has, taken out (or None)."""
+        with self._lock:
+            raw = self._replicas.pop(plant_id, None)
+        if raw is None:
+            return None
+        try:
+            snap = json.loads(raw)
+            return snap if isinstance(snap, dict) and "state" in snap else None
+        except ValueError:
+            log.error("the replicated state of plant %s is not JSON", plant_id)
+            return None
+
+    def replicas(self) -> list[str]:
+        with self._lock:
+            return sorted(self._replicas)
+
+    def superseded(self, plant_id: str, epoch: int | None = None) -> str | None:
+        """The instance that serves ``plant_id`` over this one's claim at ``epoch``
+        (default: this instance's): a higher epoch, or the same from a smaller name."""
+        epoch = self.epochs.get(plant_id, 0) if epoch is None else epoch
+        with self._lock:
+            holders = dict(self._held.get(plant_id, {}))
+        over = [(e, i) for i, e in holders.items() if e > epoch or (e == epoch and i < self.name)]
+        return min(over, key=lambda x: (-x[0], x[1]))[1] if over else None
+
+    def _notify(self, fn, plant_id: str) -> None:
+        if fn is None or self._loop is None:
+            return
+        try:
+            self._loop.call_soon_threadsafe(fn, plant_id)
+        except RuntimeError:  # the loop closed while zenoh still delivered (shutdown)
+            pass
+
+    def _on_replica(self, sample) -> None:
+        # zenoh's thread: the bytes are kept as they came (parsed at a takeover only)
+        import zenoh
+
+        parts = str(sample.key_expr).split("/")
+        if len(parts) != 4:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._replicas.pop(parts[3], None)
+            else:
+                self._replicas[parts[3]] = sample.payload.to_bytes()
 
     def _on_info(self, query) -> None:
         # answered on zenoh's thread: two constant strings, no controller touched
@@ -155,34 +291,55 @@ class Cluster:
             query.drop()
 
     def _on_token(self, sample) -> None:
-        parts = str(sample.key_expr).split("/")
-        if len(parts) != 4:
-            return
-        plant, instance = parts[2], parts[3]
-        if instance == self.name:
-            return
         import zenoh
 
+        self._token(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+    def _token(self, key: str, put: bool, notify: bool = True) -> None:
+        parts = key.split("/")
+        if len(parts) != 5:
+            return
+        plant, instance = parts[2], parts[3]
+        try:
+            epoch = int(parts[4])
+        except ValueError:
+            return
+        if instance == self.name:
+            return
         with self._lock:
-            holders = self._held.setdefault(plant, set())
-            if sample.kind == zenoh.SampleKind.PUT:
-                holders.add(instance)
-            else:
-                holders.discard(instance)
-                if not holders:
-                    del self._held[plant]
+            holders = self._held.setdefault(plant, {})
+            if put:
+                holders[instance] = epoch
+            elif holders.get(instance) == epoch:  # not a newer token of the same instance
+                del holders[instance]
+            gone = not holders
+            if gone:
+                del self._held[plant]
+            standby = gone and not put and instance in self.standby_for \
+                and plant in self._replicas
+        if not notify:
+            return
+        if put and plant in self.epochs and self.superseded(plant) is not None:
+            self._notify(self.on_superseded, plant)
+        elif standby:
+            self._notify(self.on_lost, plant)
 
     # ------------------------------------------------------------------ the view
     def holder(self, plant_id: str) -> str | None:
-        """Another instance that announces ``plant_id`` (the first by name), or None."""
+        """Another instance that announces ``plant_id`` (of the highest epoch, then the
+        first by name), or None."""
         with self._lock:
             holders = self._held.get(plant_id)
-            return min(holders) if holders else None
+            if not holders:
+                return None
+            top = max(holders.values())
+            return min(i for i, e in holders.items() if e == top)
 
     def held(self) -> list[tuple[str, str]]:
-        """Every (plant, instance) the other instances announce."""
+        """Every (plant, instance) the other instances announce (the holder of each)."""
         with self._lock:
-            return sorted((p, i) for p, hs in self._held.items() for i in hs)
+            plants = list(self._held)
+        return sorted((p, i) for p in plants if (i := self.holder(p)) is not None)
 
     async def url_of(self, instance: str) -> str | None:
         """The HTTP address of ``instance`` (asked once over zenoh, then remembered)."""
@@ -218,6 +375,13 @@ class Cluster:
         if any(i not in self._urls for _, i in pairs) and self._session is not None:
             await asyncio.to_thread(self._ask_urls, INSTANCE_KEY.format(instance="*"))
         return [{"plant": p, "owner": i, "url": self._urls.get(i)} for p, i in sorted(pairs)]
+
+
+def _undeclare(d) -> None:
+    try:
+        d.undeclare()
+    except Exception:  # the session may be closing
+        pass
 
 
 # ---------------------------------------------------------------------- HTTP

@@ -140,6 +140,11 @@ class ClusterSettings(BaseModel):
         None, description="This instance's HTTP address as others reach it "
         "(default: http://{host}:{port}); the redirects and GET /v1/plants give it."
     )
+    standby_for: list[str] = Field(
+        default_factory=list, description="Instances whose plants this one stands by for: "
+        "it keeps their replicated snapshots and takes a plant over when its owner's token "
+        "vanishes (docs/service.md, Scale-out)."
+    )
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -152,6 +157,10 @@ class ClusterSettings(BaseModel):
         if names and self.instance not in names:
             raise ValueError(f"WNCS_CLUSTER__INSTANCE {self.instance!r} is not one of "
                              f"WNCS_CLUSTER__INSTANCES {sorted(names)}")
+        for other in self.standby_for:
+            if other == self.instance or other not in names:
+                raise ValueError(f"WNCS_CLUSTER__STANDBY_FOR names {other!r}: stand by for "
+                                 "another of WNCS_CLUSTER__INSTANCES")
         for plant, owner in self.assign.items():
             if owner not in (names or {self.instance}):
                 raise ValueError(f"WNCS_CLUSTER__ASSIGN gives plant {plant!r} to {owner!r}, "

@@ -64,6 +64,8 @@ class StateStore:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.every = every
         self.metrics = metrics
+        # what a snapshot carries beside the controller's own (scale-out: its epoch, owner)
+        self.annotate = lambda snap: snap
         self._since: dict[str, int] = {}
         self._pending: dict[str, threading.Event] = {}  # last queued snapshot per plant (loop)
         self._lagging = False  # a wait ran out: none again until the writer catches up (loop)
@@ -155,7 +157,7 @@ class StateStore:
 
     def _queue(self, ctl) -> None:
         try:
-            snap = ctl.snapshot()
+            snap = self.annotate(ctl.snapshot())
         except Exception:  # a snapshot that cannot be taken must not cost the slot's reply
             log.exception("cannot take the state snapshot of plant %s", ctl.id)
             self._count("error")
@@ -236,7 +238,7 @@ class StateStore:
         self.close()
         for ctl in controllers:
             try:
-                snap = ctl.snapshot()
+                snap = self.annotate(ctl.snapshot())
             except Exception:
                 log.exception("cannot take the state snapshot of plant %s", ctl.id)
                 continue

@@ -257,6 +257,10 @@ class StepReply(BaseModel):
     timing_us: Timing
     deadline_met: bool
     missed_slots: int
+    epoch: int = Field(0, ge=0, description="Scale-out: the plant's epoch, raised by every "
+                       "takeover of the plant by a standby (actuators apply the commands of "
+                       "the highest epoch they have seen). Absent from a service that is not "
+                       "sharded, which is epoch 0.")
 
 
 class InlineScenario(_Strict):

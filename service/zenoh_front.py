@@ -21,9 +21,18 @@ which the simulator publishes back to back, cost one wake-up of the loop, not on
 each. The slots that the CSI messages of one drain close are stepped together
 (:func:`service.controller.step_batch`: one actor run for the plants of a model).
 Late, duplicate, malformed and unscheduled messages are dropped and counted,
-never fatal. Who may connect and what each peer may put, query or subscribe to is
-zenoh's to enforce (user/password, TLS, access control: :mod:`service.zenoh_security`
-builds the config and refuses an open zenoh beside an HTTP token at start).
+never fatal.
+
+Sharded (:mod:`service.cluster`), the front also carries the failover: every reply,
+downlink frame and actuator command carries the plant's ``epoch`` (a binary downlink in
+its zenoh attachment, the epoch in decimal), each plant's snapshot goes to its standby
+every ``state.every`` stepped slots, a standby takes a plant over when its owner's token
+vanishes (:meth:`ZenohFront.take_over`), and an owner superseded by a higher epoch steps
+down (:meth:`ZenohFront.step_down`).
+
+Who may connect and what each peer may put, query or subscribe to is zenoh's to enforce
+(user/password, TLS, access control: :mod:`service.zenoh_security` builds the config and
+refuses an open zenoh beside an HTTP token at start).
 """
 
 from __future__ import annotations
@@ -43,7 +52,16 @@ from pydantic import AllowInfNan, BaseModel, ConfigDict, Strict, ValidationError
 from .config import ZenohSettings
 from .controller import step_batch
 from .errors import BadInputError, PlantNotFoundError, SlotConflictError
-from .schemas import Gain, Measurement, Slot, StepBody, StepRequest, parse_step, step_of
+from .schemas import (
+    Gain,
+    Measurement,
+    PlantConfig,
+    Slot,
+    StepBody,
+    StepRequest,
+    parse_step,
+    step_of,
+)
 from .zenoh_frames import DOWNLINK_BINARY, UPLINK_BINARY, FrameError, encode_downlink, uplink_parts
 from .zenoh_security import service_config
 
@@ -165,14 +183,19 @@ class ZenohFront:
             # only the plants it owns, so that zenoh routes each plant's traffic to its
             # owner alone; each plant's inputs still come through one subscriber
             try:
-                cluster.start(s)
+                cluster.start(s, self._loop)
             except Exception:  # refused: nothing of this instance stays on the network
                 await asyncio.to_thread(s.close)
                 self.session = None
                 raise
             self._cluster = cluster
+            cluster.on_lost = self.take_over
+            cluster.on_superseded = self.step_down
             for plant_id in list(self.svc.plants.plants):
-                self.claim(plant_id)
+                if cluster.superseded(plant_id) is not None:
+                    self.step_down(plant_id)  # taken over while this instance was away
+                else:
+                    self.claim(plant_id)
         else:
             self._decl = [
                 s.declare_subscriber(SUBSCRIBED, self._on_sample,
@@ -423,10 +446,16 @@ class ZenohFront:
         pend = self._pending[plant] = _Pending(ctl.slot)
         if self.svc.store is not None and stepped:
             self.svc.store.stepped(ctl)
+        cluster, epoch = self._cluster, None
+        if cluster is not None:
+            if stepped:
+                cluster.replicate(ctl)
+            body = cluster.stamp(plant, body)
+            epoch = cluster.epochs.get(plant, 0)
         if form is not None:  # an uplink's slot: the reply on the downlink, in its form
             if form == "binary":
                 self._publish(f"wncs/{plant}/downlink", encode_downlink(json.loads(body)),
-                              _ENC_DOWN)
+                              _ENC_DOWN, None if epoch is None else str(epoch).encode())
             else:
                 self._publish(f"wncs/{plant}/downlink", body)
             return
@@ -435,26 +464,82 @@ class ZenohFront:
         sent = pend.sent(ctl.D_prev)  # also what the slot's packets are checked against
         for n in range(sc.N):
             if sent[sc.M + n]:
-                self._publish(f"wncs/{plant}/actuator/{n}/cmd", _cmd(s, ctl.u_prev_tx[n]))
+                self._publish(f"wncs/{plant}/actuator/{n}/cmd",
+                              _cmd(s, ctl.u_prev_tx[n], epoch))
 
-    def claim(self, plant_id: str) -> None:
+    def claim(self, plant_id: str, epoch: int | None = None) -> None:
         """Sharded: subscribe to a plant this instance now owns, answer its step queries,
-        and announce it (the token last, once its traffic has somewhere to go)."""
-        if self._cluster is None or plant_id in self._own or self.session is None:
+        and announce it (the token last, once its traffic has somewhere to go); its
+        snapshot goes to its standby."""
+        if self._cluster is None or self.session is None:
             return
         s = self.session
-        self._own[plant_id] = [
-            s.declare_subscriber(f"wncs/{plant_id}/**", self._on_sample,
-                                 allowed_origin=zenoh.Locality.REMOTE),
-            s.declare_queryable(QUERYABLE_KEYS[0].format(plant=plant_id), self._on_query),
-        ]
-        self._cluster.claim(plant_id)
+        if plant_id not in self._own:
+            self._own[plant_id] = [
+                s.declare_subscriber(f"wncs/{plant_id}/**", self._on_sample,
+                                     allowed_origin=zenoh.Locality.REMOTE),
+                s.declare_queryable(QUERYABLE_KEYS[0].format(plant=plant_id), self._on_query),
+            ]
+        self._cluster.claim(plant_id, epoch)
+        if plant_id in self.svc.plants:
+            self._cluster.replicate(self.svc.plants.get(plant_id), now=True)
 
-    def forget(self, plant_id: str) -> None:
+    def take_over(self, plant_id: str) -> None:
+        """A standby's takeover of ``plant_id``, whose owner's token vanished: the plant
+        built from its latest replicated snapshot, at that snapshot's epoch + 1, claimed
+        (token, subscriber, queryable). The next slot it gets is a gap from the snapshot's
+        slot: the slots since are lost, as after a restart."""
+        cluster = self._cluster
+        if cluster is None or plant_id in self.svc.plants:
+            return
+        snap = cluster.replica(plant_id)
+        if snap is None:
+            return
+        if cluster.holder(plant_id) is not None:  # somebody else serves it already
+            return
+        epoch = int(snap.get("epoch", 0)) + 1
+        try:
+            ctl = self.svc.plants.put(plant_id, PlantConfig.model_validate(snap["config"]))
+            if snap.get("scenario_hash") != ctl.sc.content_hash():
+                self.svc.plants.delete(plant_id)
+                log.error("the replicated state of plant %s is for another scenario: not "
+                          "taken over", plant_id)
+                return
+            ctl.restore(snap)
+        except Exception:  # a snapshot that does not build: nothing half made stays
+            log.exception("cannot take over plant %s", plant_id)
+            if plant_id in self.svc.plants:
+                self.svc.plants.delete(plant_id)
+            return
+        self.claim(plant_id, epoch)
+        if self.svc.store is not None:
+            self.svc.store.save(ctl)
+        log.warning("took over plant %s from instance %s at slot %s (epoch %d)", plant_id,
+                    snap.get("owner"), ctl.slot, epoch)
+
+    def step_down(self, plant_id: str) -> None:
+        """``plant_id`` is served by another instance at a higher epoch: stop serving it
+        (no more commands, the token gone; HTTP answers 307 to the new owner)."""
+        cluster = self._cluster
+        if cluster is None or plant_id not in self.svc.plants:
+            return
+        other = cluster.superseded(plant_id)
+        if other is None:
+            return
+        log.warning("plant %s is served by instance %s at a higher epoch: this instance "
+                    "(epoch %d) steps down", plant_id, other, cluster.epochs.get(plant_id, 0))
+        self.forget(plant_id, retire=False)
+        self.svc.plants.delete(plant_id)
+
+    def forget(self, plant_id: str, retire: bool = True) -> None:
         """A deleted plant: its open slot and its publishers go (its messages are then
-        dropped as for an unknown plant; sharded, they are no longer routed here)."""
+        dropped as for an unknown plant; sharded, they are no longer routed here, and its
+        standby drops its snapshot unless ``retire`` is false: a step-down)."""
         if self._cluster is not None:
-            self._cluster.release(plant_id)
+            if retire:
+                self._cluster.retire(plant_id)
+            else:
+                self._cluster.release(plant_id)
             for d in self._own.pop(plant_id, ()):
                 try:
                     d.undeclare()
@@ -469,14 +554,16 @@ class ZenohFront:
             except Exception:  # the session may be closing
                 pass
 
-    def _publish(self, key, payload: bytes, encoding=None):
+    def _publish(self, key, payload: bytes, encoding=None, attachment=None):
         pub = self._pub.get(key)
         if pub is None:
             pub = self._pub[key] = self.session.declare_publisher(key, encoding=_ENC_JSON)
         if encoding is None:
             pub.put(payload)
-        else:
+        elif attachment is None:
             pub.put(payload, encoding=encoding)
+        else:
+            pub.put(payload, encoding=encoding, attachment=attachment)
 
     def _handle_query(self, key, payload, query, t_recv):
         parts = key.split("/")
@@ -501,7 +588,16 @@ class ZenohFront:
                 self._pending[parts[1]] = _Pending(ctl.slot)
                 if self.svc.store is not None:
                     self.svc.store.stepped(ctl)
-            if binary:
+            attachment = None
+            if self._cluster is not None:
+                if stepped:
+                    self._cluster.replicate(ctl)
+                body = self._cluster.stamp(parts[1], body)
+                attachment = str(self._cluster.epochs.get(parts[1], 0)).encode()
+            if binary and attachment is not None:
+                query.reply(query.key_expr, encode_downlink(json.loads(body)),
+                            encoding=_ENC_DOWN, attachment=attachment)
+            elif binary:
                 query.reply(query.key_expr, encode_downlink(json.loads(body)),
                             encoding=_ENC_DOWN)
             else:
@@ -544,9 +640,12 @@ def _request(payload: bytes, binary: bool) -> StepBody:
          "measurements": [{"sensor": m, "value": v} for m, v in zip(sensors, values, strict=True)]})
 
 
-def _cmd(slot: int, u) -> bytes:
-    """The actuator command's payload, as ``json.dumps({"slot", "u"})`` writes it."""
+def _cmd(slot: int, u, epoch: int | None = None) -> bytes:
+    """The actuator command's payload, as ``json.dumps({"slot", "u"})`` writes it (with
+    ``"epoch"`` after them, sharded)."""
     u = float(u)
+    if epoch is not None:
+        return json.dumps({"slot": slot, "u": u, "epoch": epoch}).encode()
     if math.isfinite(u):
         return f'{{"slot": {slot}, "u": {u!r}}}'.encode()
     return json.dumps({"slot": slot, "u": u}).encode()

@@ -324,6 +324,13 @@ class ZenohTransport:
     devices, in JSON or the binary layout (``encoding``) of
     :mod:`service.zenoh_frames`; a downlink that has not arrived by the deadline is a
     missed slot. Plants are created over HTTP (``create_url``).
+
+    Fencing (a sharded service's failover): a plant's actuators, and the gateway or the
+    simulator reading the schedule or the downlink, apply only messages of the highest
+    ``epoch`` they have seen (a message without one is epoch 0; a binary downlink carries
+    it in its zenoh attachment). An older epoch's message is dropped and counted in
+    :meth:`fenced`: a stale owner of the plant cannot drive an actuator once the one
+    that took it over has been heard.
     """
 
     def __init__(self, connect: str = "tcp/127.0.0.1:7447", create_url: str | None = None,
@@ -369,7 +376,8 @@ class ZenohTransport:
         z = self.session
         # the callbacks only note what came and when; it is read on the caller's thread
         st = {"cond": threading.Condition(), "inbox": collections.deque(), "waiting": False,
-              "schedule": {}, "cmd": {}, "pub": {}, "frames": self.aggregated, "last": None}
+              "schedule": {}, "cmd": {}, "pub": {}, "frames": self.aggregated, "last": None,
+              "epoch": 0, "fenced": 0}
         key = f"wncs/{plant_id}"
         cond, inbox, now = st["cond"], st["inbox"], time.perf_counter
 
@@ -383,7 +391,9 @@ class ZenohTransport:
 
         if self.aggregated:
             def on_frame(sample):  # the downlink, its form named by its encoding
-                inbox.append((now(), str(sample.encoding), sample.payload.to_bytes()))
+                att = sample.attachment
+                inbox.append((now(), str(sample.encoding), sample.payload.to_bytes(),
+                              None if att is None else att.to_bytes()))
                 if st["waiting"]:
                     with cond:
                         cond.notify_all()
@@ -465,12 +475,18 @@ class ZenohTransport:
         inbox, schedules, cmds = st["inbox"], st["schedule"], st["cmd"]
         if st["frames"]:
             while inbox:
-                t, enc, payload = inbox.popleft()
+                t, enc, payload, att = inbox.popleft()
                 try:
-                    msg = (decode_downlink(payload) if enc == DOWNLINK_BINARY
-                           else json.loads(payload))
+                    if enc == DOWNLINK_BINARY:
+                        msg = decode_downlink(payload)
+                        if att is not None:
+                            msg["epoch"] = int(att)
+                    else:
+                        msg = json.loads(payload)
+                    if _fenced(st, msg):
+                        continue
                     schedules[msg["slot"]] = (msg, t)
-                except (ValueError, FrameError, KeyError, TypeError):
+                except (ValueError, FrameError, KeyError, TypeError, AttributeError):
                     continue  # not a frame of ours: ignored
             return
         while inbox:
@@ -478,6 +494,8 @@ class ZenohTransport:
             try:
                 msg = json.loads(payload)
                 slot = msg.get("slot")
+                if _fenced(st, msg):
+                    continue
                 if n is None:
                     schedules[slot] = (msg, t)
                 else:
@@ -513,6 +531,13 @@ class ZenohTransport:
         sched["commands"] = [{"actuator": n, "u": u} for n, (u, _) in sorted(cmds.items())]
         return sched, t_done
 
+    def fenced(self, plant_id: str) -> int:
+        """Messages of ``plant_id`` dropped for an epoch older than one already seen."""
+        st = self._plants[plant_id]
+        with st["cond"]:
+            self._sort(st)
+        return st["fenced"]
+
     def collect(self, plant_id: str, s: int):
         """(reply, the time its last part came) of slot s if it is all in, else None."""
         st = self._plants[plant_id]
@@ -544,6 +569,21 @@ class ZenohTransport:
             for s in st["subs"]:
                 s.undeclare()
         self.session.close()
+
+
+def _fenced(st, msg) -> bool:
+    """Whether the plant's actuators refuse ``msg`` (a command, the schedule or the
+    downlink) for an epoch older than the highest they have seen (counted); else notes
+    its epoch. The simulated actuators of a plant share what they have seen: an actuator
+    that has had no command of the new owner yet refuses the old one's too."""
+    epoch = msg.get("epoch", 0)
+    if not isinstance(epoch, int):
+        raise TypeError("epoch")
+    if epoch < st["epoch"]:
+        st["fenced"] += 1
+        return True
+    st["epoch"] = epoch
+    return False
 
 
 def _direct(callback):

@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from service_helpers import ROOT, csi_rows, outcome
 
 from service import zenoh_front
+from service.cluster import CLUSTER_KEYS
 from service.zenoh_frames import (
     DOWNLINK_BINARY,
     JSON,
@@ -137,10 +138,17 @@ def test_the_documents_keys_are_the_fronts():
     exactly those keys."""
     channels = {ch["address"] for ch in DOC["channels"].values()}
     front = set(zenoh_front.INPUT_KEYS + zenoh_front.OUTPUT_KEYS + zenoh_front.QUERYABLE_KEYS)
-    assert channels == front
+    # the scale-out keys, which each instance both sends and receives
+    cluster = set(CLUSTER_KEYS)
+    assert channels == front | cluster
     by_action: dict[str, set] = {"receive": set(), "send": set()}
     for op in inline(DOC["operations"]).values():
+        if op["channel"]["address"] in cluster:
+            by_action.setdefault("cluster " + op["action"], set()).add(
+                op["channel"]["address"])
+            continue
         by_action[op["action"]].add(op["channel"]["address"])
+    assert by_action["cluster send"] == by_action["cluster receive"] == cluster
     assert by_action["receive"] == set(zenoh_front.INPUT_KEYS + zenoh_front.QUERYABLE_KEYS)
     assert by_action["send"] == set(zenoh_front.OUTPUT_KEYS)
     sub = zenoh.KeyExpr(zenoh_front.SUBSCRIBED)

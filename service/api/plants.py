@@ -103,6 +103,8 @@ async def reset_plant(plant_id: PlantId, svc: ServicesDep, _auth: TokenDep) -> P
     ctl.reset()
     if svc.store is not None:
         svc.store.save(ctl)
+    if svc.zenoh is not None:  # sharded: the standby's snapshot too
+        svc.zenoh.claim(plant_id)
     return PlantState(**ctl.state())
 
 

@@ -73,6 +73,11 @@ def _outcome(svc: Services, plant_id: str, ctl, result) -> tuple[int, bytes, lis
     body, stepped = result
     if stepped and svc.store is not None:
         svc.store.stepped(ctl)
+    cluster = svc.cluster
+    if cluster is not None and cluster.sharded:  # the epoch, and the standby's snapshot
+        if stepped:
+            cluster.replicate(ctl)
+        body = cluster.stamp(plant_id, body)
     return 200, body, _JSON
 
 
