@@ -38,6 +38,7 @@ import gc
 import json
 import os
 import platform
+import resource
 import socket
 import subprocess
 import sys
@@ -142,31 +143,62 @@ class Radios:
 
 
 # --------------------------------------------------------------------------- (a) in-process
-def in_process(name: str, policy: str, n: int, warm: int = 100) -> dict:
+def switches() -> int:
+    """Involuntary context switches of this thread so far (the scheduler took the CPU)."""
+    return resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw
+
+
+def quiet(us: list[float], taken: list[bool]) -> dict:
+    """p50 / p99 of the samples during which the scheduler did not take the CPU away, and
+    the share it did."""
+    q = [x for x, t in zip(us, taken, strict=True) if not t]
+    return {"quiet_p50": float(np.percentile(q, 50)) if q else float("nan"),
+            "quiet_p99": float(np.percentile(q, 99)) if q else float("nan"),
+            "preempted": sum(taken) / max(len(taken), 1)}
+
+
+def in_process(unit: Unit, name: str, policy: str, n: int, unit_runs: int,
+               warm: int = 100) -> dict:
+    """The plant's steps between two blocks of the unit (warm, back to back: the unit of
+    this config); each step followed by one unit run too, timed apart (the unit right after
+    a step, its caches taken by the step)."""
     sc = load(scenario_path(name))
     svc = InprocService()
     summary = svc.create("p", {"scenario": name, "policy": policy, "seed": 0})
     if not svc.wait_ready("p", 120):
         raise RuntimeError(f"{policy} at {name} was not ready")
     radios = Radios(sc, 1)
+    before = unit.block(f"before {policy} {name}", unit_runs)
     gc.collect()
     gc.freeze()  # as the service does after start-up (service/app.py)
-    lat, fallback, stages = [], 0, []
+    lat, taken, unit_us, unit_taken, fallback, stages = [], [], [], [], 0, []
     for i in range(warm + n):
         body = radios.bodies()[0]
+        v0 = switches()
         t0 = ns()
         rep = svc.step("p", body)
-        lat.append((ns() - t0) / 1e3)
+        t1 = ns()
+        v1 = switches()
+        u = unit.once(i)
+        lat.append((t1 - t0) / 1e3)
+        taken.append(v1 != v0)
+        unit_us.append(u)
+        unit_taken.append(switches() != v1)
         fallback += bool(rep["fallback"])
         if i >= warm:
             stages.append(rep["timing_us"])
         radios.close([rep])
     gc.unfreeze()
+    after = unit.block(f"after {policy} {name}", unit_runs)
+    warm_unit = float(np.median(np.concatenate([t for _, t in unit.blocks[-2:]])))
     if fallback:
         raise RuntimeError(f"{policy} at {name}: {fallback} steps answered by the fallback")
     return {"what": f"{policy}", "scenario": name, "answering": summary["answering"],
-            "first_us": lat[0], **stats(lat[warm:]), "stages_us": stage_p50(stages),
-            "svc": svc, "radios": radios}
+            "first_us": lat[0], **stats(lat[warm:]), **quiet(lat[warm:], taken[warm:]),
+            "unit": {"p50": warm_unit, "before": before, "after": after},
+            "unit_after_step": {**stats(unit_us[warm:]),
+                                **quiet(unit_us[warm:], unit_taken[warm:])},
+            "stages_us": stage_p50(stages), "svc": svc, "radios": radios}
 
 
 def stage_p50(timings: list[dict]) -> dict:
@@ -210,7 +242,10 @@ class LeanHTTP:
                           b"Content-Length: %d\r\n\r\n%s" % (method, path, len(body), body))
 
     def read(self) -> tuple[int, bytes]:
-        status = int(self.f.readline().split()[1])
+        line = self.f.readline()
+        if not line:
+            raise ConnectionError("the server closed the connection")
+        status = int(line.split()[1])
         length = 0
         while True:
             line = self.f.readline()
@@ -274,8 +309,14 @@ class HttpForm:
     """Lock-step rounds over HTTP: one keep-alive connection a plant."""
 
     def __init__(self, port: int, ids: list[str]):
-        self.conns = [LeanHTTP(port) for _ in ids]
+        self.port, self.conns = port, []
         self.paths = [b"/v1/plants/%s/step" % p.encode() for p in ids]
+
+    def begin(self) -> None:
+        """New connections (the server closes those idle past its keep-alive timeout)."""
+        self.close()
+        self.conns = [LeanHTTP(self.port) for _ in self.paths]
+        time.sleep(0.05)  # accepted before the window's CPU is read
 
     def round(self, bodies: list[dict]) -> list[dict]:
         for c, path, b in zip(self.conns, self.paths, bodies, strict=True):
@@ -316,6 +357,9 @@ class ZenohForm:
                             "actuator_channels": [None] * self.sc.N, "commands": []})
         return out
 
+    def begin(self) -> None:
+        pass
+
     def close(self) -> None:
         self.tr.close()
 
@@ -343,6 +387,7 @@ def service_cpu(svc: ServiceProcess, endpoint: str, sc, plants: int, windows: in
     def window(label: str, record: bool) -> None:
         form, radios = forms[label]
         r = res[label]
+        form.begin()
         b0 = batches(svc.port)
         c0 = process_ns(pid)
         for _ in range(rounds):
@@ -517,8 +562,10 @@ def report(res: dict) -> str:
         "",
         f"**The unit** (one onnxruntime run, B = 1, one intra-op thread, of a fixed "
         f"95→300→200→100→55 MLP): p50 {u:.1f} µs, p99 {U['p99']:.1f} µs over "
-        f"{U['n']} runs in {len(U['blocks'])} blocks between the other measurements (block "
-        f"medians {U['block_p50_min']:.1f}–{U['block_p50_max']:.1f} µs).",
+        f"{U['n']} runs, back to back in {len(U['blocks'])} blocks between the other "
+        f"measurements (block medians {U['block_p50_min']:.1f}–{U['block_p50_max']:.1f} µs). "
+        "Each in-process config is against the two blocks just before and after it, the "
+        "other figures against this p50.",
         "",
         "## Goals",
         "",
@@ -534,13 +581,22 @@ def report(res: dict) -> str:
               "The request dict in, the reply dict out; one plant driven by the simulator's "
               "radio (not timed), shipped actors. First: the plant's first step in this "
               "process (its actor's first run included); p50 and p99 over the steps after "
-              "100 of warm-up.", "",
-              "| policy | scenario | answering | p50 | × unit | p99 | p99 / p50 | first | "
-              "first / p50 | stages p50: estimator / policy / matching / total | n |",
-              "|---|---|---|---:|---:|---:|---:|---:|---:|---|---:|"]
+              "100 of warm-up. Unit p50: the blocks just before and after the config; unit "
+              "after a step: one unit run right after each step, timed apart (its caches "
+              "taken by the step). Unpreempted: the "
+              "steps during which the scheduler did not take the CPU away (no involuntary "
+              "context switch of this thread, `getrusage`); preempted: the share it did.", "",
+              "| policy | scenario | answering | p50 | unit p50 | × unit | unit after a step "
+              "p50 | p99 | p99 / p50 | unpreempted p50 / p99 | preempted | first | first / p50 "
+              "| stages p50: estimator / policy / matching / total | n |",
+              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
     for r in res["inproc"]:
+        ru = r["unit"]["p50"]
         lines.append(f"| {r['what']} | {r['scenario']} | {r['answering']} | {r['p50']:.0f} | "
-                     f"{r['p50'] / u:.1f} | {r['p99']:.0f} | {r['p99'] / r['p50']:.2f} | "
+                     f"{ru:.1f} | {r['p50'] / ru:.1f} | {r['unit_after_step']['p50']:.1f} | "
+                     f"{r['p99']:.0f} | "
+                     f"{r['p99'] / r['p50']:.2f} | {r['quiet_p50']:.0f} / "
+                     f"{r['quiet_p99']:.0f} | {r['preempted']:.1%} | "
                      f"{r['first_us']:.0f} | {r['first_us'] / r['p50']:.1f} | "
                      f"{_stages(r['stages_us'])} | {r['n']} |")
     lines += ["", "Stages: the reply's own `timing_us` (µs, as the controller timed them)."]
@@ -552,8 +608,8 @@ def report(res: dict) -> str:
               "|---|---:|---:|---:|---:|",
               f"| step | {p['step']['p50']:.0f} | {p['step']['p99']:.0f} | {g0['p50']:.0f} | "
               f"{p['step']['p50'] / g0['p50']:.2f} |",
-              f"| unit | {p['unit']['p50']:.1f} | {p['unit']['p99']:.1f} | {u:.1f} | "
-              f"{p['unit']['p50'] / u:.2f} |", "",
+              f"| unit | {p['unit']['p50']:.1f} | {p['unit']['p99']:.1f} | "
+              f"{g0['unit']['p50']:.1f} | {p['unit']['p50'] / g0['unit']['p50']:.2f} |", "",
               f"Stages p50 paced: {_stages(p['stages_us'])}; back to back: "
               f"{_stages(g0['stages_us'])} (estimator / policy / matching / total, µs)."]
     c = res["cpu"]
@@ -598,10 +654,46 @@ def report(res: dict) -> str:
     lines += ["", f"Stages in the service p50, paced: {_stages(q['stages_us'])}; back to back: "
               f"{_stages(q['b2b_stages_us'])} (estimator / policy / matching / total, µs). "
               f"The plant's first step over HTTP: {q['first_us']:.0f} µs."]
+    lines += ["", "## What bounds the figures (from the measurements above)", "",
+              *[f"- {x}" for x in reading(res)]]
     if res.get("notes"):
         lines += ["", "## Notes", "", *[f"- {x}" for x in res["notes"]]]
     lines.append("")
     return "\n".join(lines)
+
+
+def reading(res: dict) -> list[str]:
+    """What the run's own figures say about where the time goes (computed, not written)."""
+    g0, p, q = res["inproc"][0], res["inproc_paced"], res["paced"]
+    st_p, st_b = p["stages_us"], g0["stages_us"]
+    gap = q["step"]["p50"] - q["floor"]["p50"]
+    out = [
+        f"Idle slots: paced at 10 ms, the unit itself (no I/O, nothing allocated) runs "
+        f"{p['unit']['p50'] / g0['unit']['p50']:.1f}× its back-to-back time "
+        f"({p['unit']['p50']:.0f} against {g0['unit']['p50']:.0f} µs), and the in-process gca "
+        f"step {p['step']['p50'] / g0['p50']:.1f}× ({p['step']['p50']:.0f} against "
+        f"{g0['p50']:.0f} µs), every stage with it (estimator {st_b.get('estimator', 0):.0f} → "
+        f"{st_p.get('estimator', 0):.0f}, policy {st_b.get('policy', 0):.0f} → "
+        f"{st_p.get('policy', 0):.0f}, matching {st_b.get('matching', 0):.0f} → "
+        f"{st_p.get('matching', 0):.0f} µs). The same idle slows the fixed code of the unit: "
+        "the slowdown is the machine's state after 10 ms idle (caches, core), which the step "
+        "meets too. A unit run right after a step (its caches taken by the step) costs "
+        + ", ".join(f"{r['unit_after_step']['p50'] / r['unit']['p50']:.1f}× (beside "
+                    f"{r['what']} at {r['scenario']})" for r in res["inproc"][:3])
+        + " the warm unit.",
+        f"Paced over HTTP, the /step round trip is {gap:.0f} µs over the floor's at p50; "
+        f"{q['in_service']['p50']:.0f} µs of the round trip is inside the service (request "
+        f"received to reply written; {q['b2b_in_service']['p50']:.0f} µs back to back), "
+        f"{q['step']['p50'] - q['floor']['p50'] - q['in_service']['p50']:.0f} µs neither "
+        "(outside the service's own timer and beyond what the floor's round trip takes).",
+        "Preemption: the share of in-process steps during which the scheduler took the CPU "
+        "away was " + ", ".join(f"{r['preempted']:.0%} ({r['what']} at {r['scenario']})"
+                                for r in res["inproc"][:3])
+        + f" (load average {res['load']} before the run); the p99 of the steps it did not "
+        "is " + ", ".join(f"{r['quiet_p99'] / r['quiet_p50']:.2f}×" for r in res["inproc"][:3])
+        + " their p50.",
+    ]
+    return out
 
 
 def _stages(st: dict) -> str:
@@ -614,21 +706,24 @@ def goals(res: dict) -> list[dict]:
     out = []
     for (what, name, _, goal), r in zip(INPROC, res["inproc"], strict=True):
         if goal is not None:
-            x = r["p50"] / u
+            x = r["p50"] / r["unit"]["p50"]
             out.append({"goal": f"in-process p50, {what} at {name}: ≤ {goal:g}× unit",
-                        "measured": f"{r['p50']:.0f} µs", "units": x,
+                        "measured": f"{r['p50']:.0f} µs (unit beside it "
+                        f"{r['unit']['p50']:.1f}; unpreempted steps {r['quiet_p50']:.0f} µs, "
+                        f"{r['quiet_p50'] / r['unit']['p50']:.1f}×)", "units": x,
                         "verdict": verdict(x, goal)})
     for r in res["inproc"][:3]:
         x = r["p99"] / r["p50"]
         out.append({"goal": f"in-process p99 ≤ 2× p50, {r['what']} at {r['scenario']}",
-                    "measured": f"p99 {r['p99']:.0f} µs, {x:.2f}× p50", "units": None,
+                    "measured": f"p99 {r['p99']:.0f} µs, {x:.2f}× p50 (unpreempted steps: "
+                    f"{r['quiet_p99'] / r['quiet_p50']:.2f}×)", "units": None,
                     "verdict": verdict(x, 2.0)})
     for r in res["inproc"][:3]:
         out.append({"goal": f"first step as fast as the thousandth, {r['what']} at "
-                    f"{r['scenario']} (read: ≤ the p99)",
-                    "measured": f"{r['first_us']:.0f} µs, {r['first_us'] / r['p50']:.1f}× p50",
-                    "units": None,
-                    "verdict": "met" if r["first_us"] <= r["p99"] else "missed"})
+                    f"{r['scenario']} (read: ≤ the p99 of the unpreempted steps)",
+                    "measured": f"{r['first_us']:.0f} µs, {r['first_us'] / r['p50']:.1f}× p50, "
+                    f"against {r['quiet_p99']:.0f}", "units": None,
+                    "verdict": "met" if r["first_us"] <= r["quiet_p99"] else "missed"})
     for label in ("zenoh aggregated JSON", "zenoh aggregated binary"):
         x = res["cpu"][label]["cpu_us"]["p50"]
         out.append({"goal": f"service CPU per plant-slot, {label} (lock-step, "
@@ -700,9 +795,8 @@ def main(argv=None) -> int:
     unit_runs = 300 if q else 2000
     unit.block("start", unit_runs)
     res["inproc"] = []
-    for what, name, policy, _ in INPROC:
-        unit.block(f"before {what} {name}", unit_runs)
-        r = in_process(name, policy, n)
+    for _, name, policy, _ in INPROC:
+        r = in_process(unit, name, policy, n, unit_runs)
         res["inproc"].append(r)
         print({k: v for k, v in r.items() if k not in ("svc", "radios")}, flush=True)
     res["inproc_paced"] = in_process_paced(unit, res["inproc"][0], paced_slots // 4)
