@@ -258,6 +258,62 @@ def test_replicated_snapshots_are_the_persisted_ones_with_epoch_and_owner(pair, 
     assert got[1] == {**want, "epoch": 0, "owner": "a"}
 
 
+# ------------------------------------------------------------------ the ACL template
+@pytest.mark.parametrize("instance_rules", [True, False])
+def test_a_cluster_behind_the_template_acl(tmp_path, instance_rules):
+    """A router that applies deploy/zenoh-acl.json5, instances that authenticate as
+    ``instance``: each sees the other's tokens (listing, redirect), the standby gets the
+    owner's snapshots, and a simulator's uplink reaches the owner. Without the template's
+    instance policy none of it does."""
+    acl = json.loads(zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh-acl.json5"))
+                     .get_json("access_control"))
+    if not instance_rules:
+        acl["policies"] = [p for p in acl["policies"] if p["id"] != "instance"]
+    (tmp_path / "acl.json5").write_text(json.dumps({"access_control": acl}))
+    (tmp_path / "users").write_text("instance:i-pw\nsimulator:s-pw\n")
+    (tmp_path / "instance").write_text("instance:i-pw\n")
+    (tmp_path / "simulator").write_text("simulator:s-pw\n")
+    port = free_port()
+    router = zenoh.open(router_config(Settings(zenoh={
+        "listen": [f"tcp/127.0.0.1:{port}"], "users": str(tmp_path / "users"),
+        "acl": str(tmp_path / "acl.json5")}))[0])
+    zconf = {"enabled": True, "mode": "client", "connect": [f"tcp/127.0.0.1:{port}"],
+             "credentials": str(tmp_path / "instance")}
+    apps = [make_app(policy=POLICY, state={"every": S}, zenoh=zconf, cluster={
+        "instance": n, "instances": ["a", "b"], "url": f"http://{n}.test:80",
+        "assign": {"p1": "a"}, "standby_for": [] if n == "a" else ["a"]}) for n in "ab"]
+    try:
+        with TestClient(apps[0]) as a, TestClient(apps[1]) as b:
+            assert a.put("/v1/plants/p1", json=SPEC).status_code == 200
+
+            def seen():
+                listed = {e["plant"]: e["owner"] for e in b.get("/v1/plants").json()["plants"]}
+                return listed.get("p1") == "a" and "p1" in _replicas(b)
+
+            if not instance_rules:
+                time.sleep(2.0)  # what would have come by now has not
+                assert not seen()
+                assert b.get("/v1/plants/p1", follow_redirects=False).status_code == 404
+                return
+            _wait(seen, what="a's plant and its snapshot seen on b")
+            r = b.get("/v1/plants/p1/state", follow_redirects=False)
+            assert r.status_code == 307 and r.headers["location"].startswith("http://a.test")
+            from sim.transports import ZenohAuth
+
+            dev = zenoh.open(zenoh_config(f"tcp/127.0.0.1:{port}", auth=ZenohAuth(
+                credentials=str(tmp_path / "simulator"))))
+            try:
+                time.sleep(0.3)
+                dev.put("wncs/p1/uplink", json.dumps(
+                    {"slot": 5, "csi": csi_rows(np.random.default_rng(3), D, L)}).encode())
+                _wait(lambda: a.get("/v1/plants/p1/state").json()["slot"] == 5,
+                      what="the uplink stepped on a")
+            finally:
+                dev.close()
+    finally:
+        router.close()
+
+
 # ------------------------------------------------------------------ processes
 def _service(args, log):
     return subprocess.Popen([sys.executable, "-m", "service", *args], stdout=log,

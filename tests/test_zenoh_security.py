@@ -171,8 +171,18 @@ def test_the_template_gives_no_peer_the_service_outputs_and_step_to_controllers_
     subjects = {s["id"]: s for s in acl["subjects"]}
     outputs = [zenoh.KeyExpr(k) for k in ("wncs/p/schedule", "wncs/p/downlink",
                                           "wncs/p/actuator/0/cmd", "wncs/p/step")]
+    cluster = [zenoh.KeyExpr(k) for k in ("wncs/@owner/p/a/0", "wncs/@instance/a",
+                                          "wncs/@state/a/p")]
     for pol in acl["policies"]:
+        names = {n for s in pol["subjects"] for n in
+                 (subjects[s].get("usernames") or []) +
+                 (subjects[s].get("cert_common_names") or [])}
+        if names == {"instance"}:  # a sharded service's own instances (Scale-out)
+            continue
         for rid in pol["rules"]:
+            # the scale-out keys are the instances' alone
+            assert not any(zenoh.KeyExpr(k).intersects(c) for k in rules[rid]["key_exprs"]
+                           for c in cluster), rid
             r = rules[rid]
             ingress = "ingress" in (r.get("flows") or ["ingress", "egress"])
             if not ingress or r["permission"] != "allow":
