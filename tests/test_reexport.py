@@ -33,8 +33,8 @@ from wncs.scenario import load  # noqa: E402
 MODELS = scenario_path("L10-N10-M10").parents[1] / "models"
 SHIPPED = ["L10-N10-M10", "L15-N15-M15", "L20-N20-M20"]
 HID = (24, 16)
-# nodes onnxruntime ran per call in the graphs that computed κ̂ by its erf chain
-ERF_GRAPH_NODES = {"L4-N5-M6": 62, "L5-N5-M5": 55, "L8-N10-M12": 67, "L10-N10-M10": 113,
+# nodes onnxruntime ran per call in the graphs the shipped ones were re-exported from
+PREVIOUS_GRAPH_NODES = {"L4-N5-M6": 62, "L5-N5-M5": 55, "L8-N10-M12": 67, "L10-N10-M10": 113,
                    "L12-N15-M18": 74, "L15-N15-M15": 68, "L20-N20-M20": 123}
 
 
@@ -117,6 +117,52 @@ def test_jacobi_scaling_needs_fewer_steps_and_keeps_the_solution(name):
         np.testing.assert_allclose(zt, z, rtol=1e-10, atol=1e-12)
     with pytest.raises(ValueError, match="positive diagonal"):
         jacobi_scaled(np.diag([1.0, 0.0]))
+
+
+def _graph_solve(actor, solver, p, x, binary):
+    """z of ActorGraph.solve (scaled back) for float32 masks ``p`` (B, N) and states x."""
+    w = ex.ActorGraph(actor, solver=solver)
+    z = w.solve("p", binary)
+    f = onnx.TensorProto.FLOAT
+    h = onnx.helper
+    graph = h.make_graph(w.g.nodes, "solve", [h.make_tensor_value_info("p", f, None),
+                                              h.make_tensor_value_info("x_hat", f, None)],
+                         [h.make_tensor_value_info(z, f, None)], w.g.inits)
+    opsets = [h.make_opsetid("", ex.OPSET)] + ([h.make_opsetid(ex.ORT_DOMAIN, 1)]
+                                               if solver == "inverse" else [])
+    m = h.make_model(graph, opset_imports=opsets)
+    m.ir_version = ex.IR_VERSION
+    out = ex._session(m).run(None, {"p": p.astype(np.float32), "x_hat": x.astype(np.float32)})
+    return out[0].astype(np.float64) * w.z_scale(binary)
+
+
+@pytest.mark.parametrize("binary", [True, False], ids=["turns", "subset"])
+@pytest.mark.parametrize("name", SHIPPED)
+def test_inverse_solve_in_the_graph_matches_float64(name, binary):
+    """The graph's one-node solve (onnxruntime's Inverse) against float64 LAPACK on the
+    shipped systems, over masks from empty to full and x̂ over seven decades: within the
+    1e-4 the trained Newton–Schulz steps it replaces were sized for (float32 LU on the
+    scaled systems reaches 8e-5 at L15), 1e-6 in the median."""
+    sc, actor = actor_for(name, control="turns" if binary else "subset",
+                          prior="alt" if binary else None)
+    g = subset_gain(name)[1]
+    rng = np.random.default_rng(11)
+    p = masks(sc.N, 2000, binary, rng)
+    x = rng.standard_normal((2000, sc.K)) * 10.0 ** rng.uniform(-3, 4, (2000, 1))
+    pf = p.astype(np.float32).astype(np.float64)  # the graph's float32 mask
+    xf = x.astype(np.float32).astype(np.float64)
+    M = pf[:, :, None] * g.G[None] * pf[:, None, :] + (1 - pf)[:, :, None] * np.eye(sc.N)
+    z_ref = np.linalg.solve(M, (pf * (xf @ g.H.T))[..., None])[..., 0]
+    scale = np.maximum(np.abs(z_ref).max(axis=1), 1e-30)
+    err = {s: (np.abs(_graph_solve(actor, s, p, x, binary) - z_ref).max(axis=1) / scale)
+           for s in ex.SOLVERS}
+    ok = np.abs(z_ref).max(axis=1) > 0
+    # the criterion the Newton–Schulz step counts were chosen by (solve_plan)
+    assert err["inverse"][ok].max() <= 1e-4 and err["newton_schulz"][ok].max() <= 1e-4
+    assert np.median(err["inverse"][ok]) <= 1e-6
+    assert np.all(err["inverse"][~ok] == 0.0)  # no actuator owed: z = 0
+    with pytest.raises(ValueError, match="not one of"):
+        ex.ActorGraph(actor, solver="cg")
 
 
 def test_fractional_lower_bound_is_reached_near_its_minimiser():
@@ -263,7 +309,45 @@ def _model_of(w):
     return m
 
 
-def _graph_kappa(actor, sc, gains):
+def test_kappa_in_the_graph_is_the_success_probability_for_any_positive_gain():
+    """½ + ½ erf(z/√2) of the graph (the shipped form, ``kappa="erf"``) against float64
+    1 − ε(γ) (wncs.channel), gains from
+    10⁻⁴⁵ to 10³⁸: within float32 rounding (6·10⁻⁸ absolute) plus what the float32
+    argument moves, 1e-6 relative in z; exactly the torch actor's float32 κ̂ on the
+    decade gains of the scenarios."""
+    sc, actor = actor_for("L5-N5-M5")
+    n = sc.D * sc.L
+    g = np.concatenate([10.0 ** np.linspace(-45, 38, 4000), 10.0 ** np.arange(-10, 0),
+                        [0.0]])
+    g = np.resize(g, (len(g) + n - 1) // n * n).astype(np.float32)
+    B = len(g) // n
+    feeds = {k: np.zeros((B, *v.shape[1:]), np.float32)
+             for k, v in ex.probe_states(actor, 1).items()}
+    feeds["csi"] = g.reshape(B, sc.D, sc.L)
+    w = ex.ActorGraph(actor)
+    w.model()
+    sess = ex._session(ex.with_outputs(_model_of(w), [w.kappa_e]))
+    e = sess.run([w.kappa_e], feeds)[0].ravel().astype(np.float64)
+    kap = 0.5 + 0.5 * e
+    eps = np.finfo(np.float32).eps
+    with np.errstate(divide="ignore"):  # gain 0: z = −∞
+        gamma = snr(g.astype(np.float64), sc.p_max_dbm, sc.noise_dbm)
+        ref = success_probability(gamma, sc.rate, sc.blocklength)
+        # the slope of Φ(z) bounds what float32 rounding of the argument can move
+        h = g.astype(np.float64) * (1 + 4 * eps)
+        slope = np.abs(success_probability(snr(h, sc.p_max_dbm, sc.noise_dbm), sc.rate,
+                                           sc.blocklength) - ref)
+    assert np.all(np.isfinite(kap)) and kap.min() >= 0.0 and kap.max() <= 1.0
+    assert np.all(np.abs(kap - ref) <= 2 * eps + 30 * slope + 1e-6 * ref)
+    assert np.all(np.diff(kap[:4000]) >= -2 * eps)  # monotone in the gain
+    with torch.no_grad():
+        t = actor.features.kappa_hat(torch.from_numpy(feeds["csi"])).numpy().ravel()
+    dec = np.isin(g, np.float32(10.0 ** np.arange(-10, 0)))
+    np.testing.assert_allclose(kap[dec], t[dec], atol=2 * eps, rtol=0)
+    assert kap[g == 0].max() == 0.0 and kap[g >= 1e-6].min() == 1.0
+
+
+def _graph_kappa(actor, sc, gains, kappa="table"):
     """κ̂ = ½ + ½e of the written graph for float32 ``gains`` (1-D), in float64."""
     n = sc.D * sc.L
     g = np.resize(gains, (len(gains) + n - 1) // n * n).astype(np.float32)
@@ -271,7 +355,7 @@ def _graph_kappa(actor, sc, gains):
     feeds = {k: np.zeros((B, *v.shape[1:]), np.float32)
              for k, v in ex.probe_states(actor, 1).items()}
     feeds["csi"] = g.reshape(B, sc.D, sc.L)
-    w = ex.ActorGraph(actor)
+    w = ex.ActorGraph(actor, kappa)
     w.model()
     sess = ex._session(ex.with_outputs(_model_of(w), [w.kappa_e]))
     e = sess.run([w.kappa_e], feeds)[0].ravel().astype(np.float64)
@@ -285,11 +369,12 @@ def _success_f64(sc, g):
 
 
 def test_kappa_table_is_the_success_probability_within_its_stated_bound(monkeypatch):
-    """κ̂ of the graph (the table gathered at ln g) against float64 1 − ε(γ) (wncs.channel)
-    on float32 gains from 10⁻⁴⁵ to 10³⁸, densest where it rises: within the bound
-    ``kappa_table`` states (and the metadata records), which it nearly reaches; exactly 0
-    at gain 0 and 1 from 10⁻⁶ up, monotone; and a table of 1/64 the cells misses that
-    bound, so the check can fail."""
+    """``kappa="table"``: κ̂ of the graph (the table gathered at ln g) against float64
+    1 − ε(γ) (wncs.channel) on float32 gains from 10⁻⁴⁵ to 10³⁸, densest where it rises:
+    within the bound ``kappa_table`` states (and the metadata records), which it nearly
+    reaches; exactly 0 at gain 0 and 1 from 10⁻⁶ up, monotone; a table of 1/64 the cells
+    misses that bound, so the check can fail; the erf chain on the same gains is within
+    10⁻⁶; an exported table graph computes the actor and records the bound."""
     sc, actor = actor_for("L5-N5-M5")
     radio = actor.features.radio
     lo, inv_h, table, err = ex.kappa_table(radio)
@@ -318,6 +403,14 @@ def test_kappa_table_is_the_success_probability_within_its_stated_bound(monkeypa
     finally:
         monkeypatch.undo()
         ex.kappa_table.cache_clear()
+    g3, kap3, _ = _graph_kappa(actor, sc, g, "erf")
+    assert np.abs(kap3 - _success_f64(sc, g3)).max() <= 1e-6
+    model, _ = ex.actor_graph(actor, "table")
+    assert sum(n.op_type == "Gather" for n in model.graph.node) == 1
+    assert not any(n.op_type == "Erf" for n in model.graph.node)
+    ex.check_against_actor(model, actor, ex.probe_states(actor, 256, seed=3))
+    with pytest.raises(ValueError, match="not one of"):
+        ex.actor_graph(actor, "lut")
 
 
 @pytest.mark.parametrize("name", ["L10-N10-M10", "L20-N20-M20"])
@@ -372,7 +465,7 @@ def test_every_shipped_actor_is_rebuilt_by_the_training_builder(path):
 def test_shipped_actor_keeps_the_interface_and_its_metadata(path):
     """SPEC §3 inputs and outputs with their shapes, opset ≥ 17, the metadata the service
     checks, the training config and the record of the re-export; fewer nodes run than the
-    erf-chain graph it came from; κ̂ by the table, whose bound the metadata states."""
+    graph it came from, fewer where the turns mask was computed from κ̂."""
     model = onnx.load(str(path))
     meta = {p.key: p.value for p in model.metadata_props}
     K, M, N, L = (int(meta[k]) for k in "KMNL")
@@ -388,19 +481,18 @@ def test_shipped_actor_keeps_the_interface_and_its_metadata(path):
     assert meta["mapping"] == "gca" and meta["knowledge"] == "success"
     assert json.loads(meta["config"])["scenario"].endswith(f"{meta['scenario']}.json")
     assert len(meta["reexported_from_sha256"]) == 64
-    if meta["control_output"] == "turns":
-        assert meta["solver"].startswith("newton_schulz:") and meta["solver"].endswith(
-            ":jacobi")
-    # fewer nodes run than the erf-chain graphs they were re-exported from
-    assert rx.node_counts(path)["run"] < ERF_GRAPH_NODES[meta["scenario"]]
-    arrays = rx.named_arrays(model)
-    if "actor.features.x_scale" in arrays:  # a live branch reads κ̂: the table, its bound
-        sc = load(scenario_path(meta["scenario"]))
-        err = ex.kappa_table(builder.radio_constants(sc))[3]
-        assert meta[ex.KAPPA_KEY] == f"table:{ex.KAPPA_CELLS}:max_err={err:.2g}"
-        assert not any(n.op_type == "Erf" for n in model.graph.node)
-    else:
-        assert ex.KAPPA_KEY not in meta
+    if meta["control_output"] == "turns":  # onnxruntime's Inverse of the scaled system
+        assert meta["solver"] == "inverse:jacobi"
+        inv = [n for n in model.graph.node if n.op_type == "Inverse"]
+        assert len(inv) == 1 and inv[0].domain == ex.ORT_DOMAIN
+    assert {o.domain for o in model.opset_import} <= {"", ex.ORT_DOMAIN}
+    # no more nodes run than in the graphs they were re-exported from; fewer with turns,
+    # whose mask no longer reduces κ̂
+    run = rx.node_counts(path)["run"]
+    before = PREVIOUS_GRAPH_NODES[meta["scenario"]]
+    assert run < before if meta["control_output"] == "turns" else run <= before
+    assert ex.KAPPA_KEY not in meta and not any(n.op_type == "Gather"
+                                                for n in model.graph.node)
 
 
 def test_reexporting_a_shipped_actor_reproduces_it_exactly(tmp_path):

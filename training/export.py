@@ -10,11 +10,15 @@ The graph is written node by node from the actor's modules (:class:`ActorGraph`)
 traced: onnxruntime at batch 1 pays for every node it runs, so the graph computes the
 policy of :class:`training.policies.Actor` with as few run-time nodes as it can. The
 affine parts of the input normalisation are folded into the first layers' weights, the
-parts with a logarithm share one Log, κ̂ = 1 − ε(γ) is gathered from a table at the cell
-of that Log's ln g (:func:`kappa_table`; its error bound against 1 − ε(γ) goes into the
-metadata; stored as e = 2κ̂ − 1, the ½ folded into its consumers), the ``turns`` mask
-compares the gain with the torch actor's κ̂ = ½ threshold (:func:`half_gain`), the VoI
-quadratic forms are Gemms, the prior's
+parts with a logarithm share one Log, κ̂ = 1 − ε(γ) enters as erf(z/√2) (κ̂ = ½ + ½ erf,
+the ½ folded into its consumers; a table of κ̂ gathered at the cell of ln g,
+:func:`kappa_table`, is the alternative ``kappa="table"``: 5 nodes fewer, no faster on
+the shipped actors, within 5.7·10⁻⁵ of 1 − ε(γ) where the erf chain is within 10⁻⁶), the
+``turns`` mask compares the largest gain with the torch actor's κ̂ = ½ threshold
+(:func:`half_gain`), the ``subset``/``turns`` system is solved by onnxruntime's Inverse
+operator (domain com.microsoft: such a file runs on onnxruntime, not on every ONNX
+runtime) instead of the actor's unrolled Newton–Schulz steps, the VoI quadratic forms
+are Gemms, the prior's
 broadcast over channels is a column block of the output layer, and a branch whose
 output layer is zero is a constant. The trained parameters are stored as they were
 trained (initializers ``actor.<state_dict key>``) and the folded weights are constant
@@ -74,6 +78,9 @@ def git_commit(root=None) -> str:
 
 
 # ---------------------------------------------------------------------- κ̂ by table
+KAPPA_FORMS = ("erf", "table")
+SOLVERS = ("newton_schulz", "inverse")
+ORT_DOMAIN = "com.microsoft"  # onnxruntime's contrib operators (Inverse)
 KAPPA_CELLS = 1 << 16
 """Cells of the κ̂ table over the gains where 1 − ε(γ) rises from 10⁻⁹ to 1 − 10⁻⁹."""
 KAPPA_TAIL = 1e-9
@@ -176,7 +183,12 @@ class ActorGraph:
     2κ̂ − 1]; ``blocks`` maps them to the columns of the actor's feature vector.
     """
 
-    def __init__(self, actor):
+    def __init__(self, actor, kappa: str = "erf", solver: str = "inverse"):
+        if kappa not in KAPPA_FORMS:
+            raise ValueError(f"kappa '{kappa}' is not one of {KAPPA_FORMS}")
+        if solver not in SOLVERS:
+            raise ValueError(f"solver '{solver}' is not one of {SOLVERS}")
+        self.kappa, self.solver = kappa, solver
         self.actor = actor.eval()
         self.g = _Graph()
         self.sd = {k: v.detach().cpu().numpy() for k, v in actor.state_dict().items()}
@@ -276,17 +288,29 @@ class ActorGraph:
 
     @cached_property
     def kappa_e(self) -> str:
-        """e = 2κ̂ − 1 (B, (M+N)·L), κ̂ = 1 − ε(γ) of every pair (paper eq. 3), from the
-        table of :func:`kappa_table` gathered at the cell of ln g (the CSI block of the
-        shared Log): 6 nodes where the erf chain of Features.kappa_hat took 11."""
-        g, DL = self.g, self.D * self.L
-        lo, inv_h, table, _ = kappa_table(self.actor.features.radio)
-        lg = g.op("Slice", self.logs[0], g.ints([self.o_ln_csi]), g.ints([self.o_ln_csi + DL]),
-                  g.ints([1]))
-        cell = g.op("Mul", g.op("Sub", lg, g.const(lo)), g.const(inv_h))
-        idx = g.op("Cast", g.op("Clip", cell, g.const(0.0), g.const(len(table) - 1.0)),
-                   to=TensorProto.INT64)
-        return g.op("Gather", g.const(table), idx, axis=0)
+        """e = 2κ̂ − 1 (B, (M+N)·L), κ̂ = 1 − ε(γ) of every pair (paper eq. 3).
+
+        ``kappa="erf"``: e = erf(z/√2), z/√2 = (ln a − r ln 2) / √((2/l)(1 − a⁻²) + ε),
+        a = 1 + g·P/σ² (Features.kappa_hat with the constants gathered; ε = 2 ln²2 · 10⁻³⁰
+        keeps its floor), 11 nodes. ``kappa="table"``: gathered from :func:`kappa_table` at
+        the cell of ln g (the CSI block of the shared Log), 6 nodes."""
+        g = self.g
+        if self.kappa == "table":
+            DL = self.D * self.L
+            lo, inv_h, table, _ = kappa_table(self.actor.features.radio)
+            lg = g.op("Slice", self.logs[0], g.ints([self.o_ln_csi]),
+                      g.ints([self.o_ln_csi + DL]), g.ints([1]))
+            cell = g.op("Mul", g.op("Sub", lg, g.const(lo)), g.const(inv_h))
+            idx = g.op("Cast", g.op("Clip", cell, g.const(0.0), g.const(len(table) - 1.0)),
+                       to=TensorProto.INT64)
+            return g.op("Gather", g.const(table), idx, axis=0)
+        snr, rate, bl = self.actor.features.radio
+        a = g.op("Add", g.op("Mul", self.cf, g.const(snr)), g.const(1.0))
+        num = g.op("Sub", g.op("Log", a), g.const(rate * LN2))
+        var = g.op("Mul", g.op("Sub", g.const(1.0), g.op("Pow", a, g.const(-2.0))),
+                   g.const(2.0 / bl))
+        den = g.op("Sqrt", g.op("Add", var, g.const(2 * LN2 ** 2 * 1e-30)))
+        return g.op("Erf", g.op("Div", num, den))
 
     @cached_property
     def voi_w(self) -> str:
@@ -526,10 +550,13 @@ class ActorGraph:
         return g.op("Mul", g.op("Tanh", h), g.op("Tile", "x_hat", g.ints([1, self.N])))
 
     def solve(self, p: str, binary: bool) -> str:
-        """z = M(p)⁻¹ (p ⊙ H x̂) (B, N) by the actor's Newton–Schulz steps (policies.py),
-        M(p) = diag(p) Gs diag(p) + diag(1 − p) = p_c ⊙ (p_r ⊙ Gs − I) + I; for binary p on
-        the Jacobi-scaled system, M̃(p) = (p pᵀ) ⊙ (G̃ − I) + I (G̃ has a unit diagonal), z
-        scaled back by the caller (``z_scale``)."""
+        """z = M(p)⁻¹ (p ⊙ H x̂) (B, N), M(p) = diag(p) Gs diag(p) + diag(1 − p) =
+        p_c ⊙ (p_r ⊙ Gs − I) + I; for binary p on the Jacobi-scaled system,
+        M̃(p) = (p pᵀ) ⊙ (G̃ − I) + I (G̃ has a unit diagonal), z scaled back by the caller
+        (``z_scale``). ``solver="inverse"``: onnxruntime's batched Inverse (LU, operator
+        domain com.microsoft), one node; ``"newton_schulz"``: the actor's Newton–Schulz
+        steps (policies.py, trained with), 3 nodes a step. M(p) is symmetric positive
+        definite for every p (policies.masked_spectrum), so both solve the same system."""
         g, N, a = self.g, self.N, self.actor
         Gs, H = self.buf("Gs"), self.buf("Hs")
         eye, c = np.eye(N), a.solve_c
@@ -543,11 +570,14 @@ class ActorGraph:
         else:
             Mp = g.op("Add", g.op("Mul", pc, g.op("Sub", g.op("Mul", pr, g.const(Gs)),
                                                     g.const(eye))), g.const(eye))
-        # X₁ = 2c I − c² M, then X ← X (2I − M X)
-        X = g.op("Add", g.op("Mul", Mp, g.const(-c * c)), g.const(2 * c * eye))
-        two = g.const(2 * eye)
-        for _ in range(a.solve_iters - 1):
-            X = g.op("MatMul", X, g.op("Sub", two, g.op("MatMul", Mp, X)))
+        if self.solver == "inverse":  # onnxruntime's batched LU inverse, one node
+            X = g.op("Inverse", Mp)
+            self.g.nodes[-1].domain = ORT_DOMAIN
+        else:  # X₁ = 2c I − c² M, then X ← X (2I − M X)
+            X = g.op("Add", g.op("Mul", Mp, g.const(-c * c)), g.const(2 * c * eye))
+            two = g.const(2 * eye)
+            for _ in range(a.solve_iters - 1):
+                X = g.op("MatMul", X, g.op("Sub", two, g.op("MatMul", Mp, X)))
         b = g.op("Mul", pc, g.op("Unsqueeze", g.op("MatMul", "x_hat", g.const(H.T)),
                                   g.ints([2])))
         return g.op("Reshape", g.op("MatMul", X, b), g.ints([-1, N]))
@@ -641,16 +671,22 @@ class ActorGraph:
         outputs = [helper.make_tensor_value_info("a_com", f, ["B", *com]),
                    helper.make_tensor_value_info("a_ctrl", f, ["B", N])]
         graph = helper.make_graph(self.g.nodes, "wncs_actor", inputs, outputs, self.g.inits)
-        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
+        opsets = [helper.make_opsetid("", OPSET)]
+        if any(n.domain == ORT_DOMAIN for n in self.g.nodes):
+            opsets.append(helper.make_opsetid(ORT_DOMAIN, 1))
+        model = helper.make_model(graph, opset_imports=opsets,
                                   producer_name="wncs-edge training.export")
         model.ir_version = IR_VERSION
         return model
 
 
-def actor_graph(actor) -> tuple[onnx.ModelProto, list[str]]:
-    """The ONNX model of ``actor`` (no metadata) and the branches left out as constant."""
+def actor_graph(actor, kappa: str = "erf", solver: str = "inverse"
+                ) -> tuple[onnx.ModelProto, list[str]]:
+    """The ONNX model of ``actor`` (no metadata) and the branches left out as constant;
+    ``kappa``: how κ̂ is computed (:meth:`ActorGraph.kappa_e`), ``solver``: how the
+    ``subset``/``turns`` system is solved (:meth:`ActorGraph.solve`)."""
     with torch.no_grad():
-        w = ActorGraph(actor)
+        w = ActorGraph(actor, kappa, solver)
         return w.model(), w.dead
 
 
@@ -730,7 +766,8 @@ def check_against_actor(model: onnx.ModelProto, actor, feeds: dict | None = None
     return res
 
 
-def export_actor(actor, path, scenario, metadata: dict) -> Path:
+def export_actor(actor, path, scenario, metadata: dict, kappa: str = "erf",
+                 solver: str = "inverse") -> Path:
     """Write ``actor`` to ``path`` (ONNX, opset 17) with metadata; runs ``onnx.checker`` and
     :func:`check_against_actor`, and writes nothing when either fails.
 
@@ -739,12 +776,12 @@ def export_actor(actor, path, scenario, metadata: dict) -> Path:
     ``dead_branches`` when a branch is a constant (``input_scales`` when none reads the
     features, so that :mod:`training.reexport` can still rebuild the actor), and
     ``kappa_hat`` (``table:<cells>:max_err=<bound>``, :func:`kappa_table`) when the graph
-    holds the κ̂ table.
+    holds the κ̂ table (``kappa="table"``).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     sc = scenario
-    model, dead = actor_graph(actor)
+    model, dead = actor_graph(actor, kappa, solver)
     meta = {"scenario": sc.name, "scenario_hash": sc.content_hash(), "K": sc.K, "M": sc.M,
             "N": sc.N, "L": sc.L, "git_commit": git_commit(), "interface": "wncs-actor-1"}
     meta.update(metadata)

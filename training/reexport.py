@@ -1,7 +1,7 @@
 """Re-export a shipped actor with the current graph code, without retraining.
 
 ``python -m training.reexport MODEL.onnx --out NEW.onnx [--episodes 16] [--rtol 1e-4]
-[--measure [--measure-episodes 100]]``
+[--kappa erf|table] [--solver inverse|newton_schulz] [--measure [--measure-episodes 100]]``
 
 A shipped model's run directory and checkpoint may be gone; its ONNX file still holds
 the training config (metadata ``config``) and the trained parameters (initializers
@@ -50,7 +50,16 @@ from wncs.scenario import load
 from .algos import make_algorithm
 from .builder import base_gains, build_actor
 from .config import TrainConfig
-from .export import DEAD_KEY, MASK, SCALES_KEY, export_actor, git_commit, with_outputs
+from .export import (
+    DEAD_KEY,
+    KAPPA_FORMS,
+    MASK,
+    SCALES_KEY,
+    SOLVERS,
+    export_actor,
+    git_commit,
+    with_outputs,
+)
 from .policies import Actor
 
 
@@ -288,8 +297,10 @@ def rebuild(model: onnx.ModelProto, name: str = "model"):
     return actor.eval(), sc, meta, rebuilt
 
 
-def reexport(path, out, episodes: int = 16, rtol: float = 1e-4) -> dict:
-    """Rebuild, verify, export, verify again, then move into ``out``. Returns the checks."""
+def reexport(path, out, episodes: int = 16, rtol: float = 1e-4, kappa: str = "erf",
+             solver: str = "inverse") -> dict:
+    """Rebuild, verify, export (``kappa``, ``solver``: :func:`training.export.actor_graph`),
+    verify again, then move into ``out``. Returns the checks."""
     path, out = Path(path), Path(out)
     model = onnx.load(str(path))
     actor, sc, meta, rebuilt = rebuild(model, path.name)
@@ -304,21 +315,20 @@ def reexport(path, out, episodes: int = 16, rtol: float = 1e-4) -> dict:
         if turns:
             torch_out[MASK] = actor.turn_mask(t["csi"], t["aoi"]).numpy()
     checks = {"torch": compare(old, torch_out, rtol, "the rebuilt actor")}
-    solver = {"subset": f"newton_schulz:{actor.solve_iters}",
-              "turns": f"newton_schulz:{actor.solve_iters}:jacobi"}.get(actor.control_output,
-                                                                       "none")
+    steps = f"newton_schulz:{actor.solve_iters}" if solver == "newton_schulz" else solver
+    solved = {"subset": steps, "turns": f"{steps}:jacobi"}.get(actor.control_output, "none")
     extra = {"reexported_from_sha256": sha256(path), "reexport_git_commit": git_commit(),
-             "solver": solver}
+             "solver": solved}
     tmp = out.with_name(out.name + ".part")
     try:
-        export_actor(actor, tmp, sc, {**meta, **extra})
+        export_actor(actor, tmp, sc, {**meta, **extra}, kappa=kappa, solver=solver)
         new_model = onnx.load(str(tmp))
         new = _run(_session(with_mask_output(new_model) if turns else new_model), feeds, names)
         checks["onnx"] = compare(old, new, rtol, "the new ONNX file")
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
-    return {"model": str(path), "out": str(out), "solver": solver,
+    return {"model": str(path), "out": str(out), "solver": solved,
             "buffers_rebuilt": rebuilt, "checks": checks}
 
 
@@ -435,6 +445,11 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=16,
                    help="EVAL-purpose rollouts of the old model whose states are compared")
     p.add_argument("--rtol", type=float, default=1e-4)
+    p.add_argument("--kappa", choices=KAPPA_FORMS, default="erf",
+                   help="κ̂ by its erf chain or gathered from a table (training.export)")
+    p.add_argument("--solver", choices=SOLVERS, default="inverse",
+                   help="the subset/turns solve: onnxruntime's Inverse or the actor's "
+                        "Newton–Schulz steps")
     p.add_argument("--measure", action="store_true",
                    help="then print node counts, J of both (SPEC §2) and of the float64 "
                         "actor, and whether their schedules agree; latency: "
@@ -444,7 +459,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     try:
-        report = reexport(a.model, a.out, a.episodes, a.rtol)
+        report = reexport(a.model, a.out, a.episodes, a.rtol, a.kappa, a.solver)
     except (ReexportError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
