@@ -222,6 +222,36 @@ def test_a_superseded_owner_steps_down_and_its_commands_are_fenced(pair):
         drv.close()
 
 
+def test_binary_downlinks_and_step_replies_carry_the_epoch(pair):
+    """The binary layout has no epoch field: a sharded service sends it as the message's
+    zenoh attachment (the simulator's gateway reads it); the JSON step reply has it."""
+    from service.zenoh_frames import UPLINK_BINARY, decode_downlink, encode_uplink
+
+    port, apps = pair
+    a = apps["a"]
+    assert a.put("/v1/plants/p1", json=SPEC).status_code == 200
+    t = ZenohTransport(f"tcp/127.0.0.1:{port}", frames="aggregated", encoding="binary")
+    rng = np.random.default_rng(4)
+    try:
+        t.create("p1", SPEC, M, N)
+        r = t.step("p1", {"slot": 0, "csi": csi_rows(rng, D, L), "measurements": [],
+                          "acks": []}, 5.0)
+        assert r["slot"] == 0 and r["epoch"] == 0
+        q = zenoh.open(zenoh_config(f"tcp/127.0.0.1:{port}"))
+        try:
+            rep, = q.get("wncs/p1/step", payload=encode_uplink(1, csi_rows(rng, D, L)),
+                         encoding=zenoh.Encoding(UPLINK_BINARY), timeout=5.0)
+            assert decode_downlink(rep.ok.payload.to_bytes())["slot"] == 1
+            assert rep.ok.attachment.to_bytes() == b"0"
+            rep, = q.get("wncs/p1/step", payload=json.dumps(
+                {"slot": 2, "csi": csi_rows(rng, D, L)}).encode(), timeout=5.0)
+            assert json.loads(rep.ok.payload.to_bytes())["epoch"] == 0
+        finally:
+            q.close()
+    finally:
+        t.close()
+
+
 def test_a_deleted_plant_is_not_taken_over(pair):
     port, apps = pair
     a, b = apps["a"], apps["b"]
