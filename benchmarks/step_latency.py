@@ -617,7 +617,8 @@ def report(res: dict) -> str:
     lines += ["", "## (b) Service CPU per plant-slot (µs, L5-N5-M5, gca)", "",
               f"Lock-step rounds of {a['plants']} plants a form, {a['windows']} windows of "
               f"{a['rounds']} rounds a form, the forms taking turns; the service's CPU (all "
-              "its threads) over a window's plant-slots. Mean batch: plants stepped by one "
+              "its threads, the front not in use included: one process serves HTTP and "
+              "zenoh) over a window's plant-slots. Mean batch: plants stepped by one "
               "actor run (`wncs_step_batch_size`). In service: the replies' "
               "`timing_us.total`.", "",
               "| form | CPU p50 | × unit | CPU p99 | mean batch | in service p50 | p99 | "
