@@ -275,6 +275,9 @@ class PlantController:
     def _set_active(self) -> None:
         self.metrics.fallback_active.labels(self.id).set(0.0 if self.policy is not None
                                                          else 1.0)
+        for p in (self.policy, self.stand_in, self.fallback):  # made now, not in a slot
+            if p is not None and not isinstance(p, GCAPolicy):
+                self.one_plant(p)
 
     # ------------------------------------------------------------------ failures
     def _failed(self, errors: list | None, stage: str, e: BaseException) -> list:

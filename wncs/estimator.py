@@ -500,16 +500,14 @@ class LoopFilter:
         y = self._y0 if y is None else y
         with_prior = Q is not None
         Q = Q if with_prior else self._Q0
+        # the kernel takes C-contiguous float64 only (refusing costs more than a copy)
+        x_hat, R, u_rx, y, Q = (a if a.flags.c_contiguous and a.dtype == np.float64
+                                else np.ascontiguousarray(a, dtype=np.float64)
+                                for a in (x_hat, R, u_rx, y, Q))
         x, Rn, P, costs = np.empty(K), np.empty((K, K)), np.empty((K, K)), self._costs
-        args = [self._T, self._wv, rows.m, K, rows.Lv, self.C, rows.r, R, self.A, self.Lw,
-                x_hat, self.B, u_rx, y, Q, x, Rn, P, costs]
-        try:
-            status = self.kernels.sqrt_slot(*args)
-        except TypeError:  # an input that is not C-contiguous float64 (the slot path's are)
-            c = np.ascontiguousarray
-            x_hat, R, u_rx, y, Q = (c(a, dtype=np.float64) for a in (x_hat, R, u_rx, y, Q))
-            args[7], args[10], args[12], args[13], args[14] = R, x_hat, u_rx, y, Q
-            status = self.kernels.sqrt_slot(*args)
+        status = self.kernels.sqrt_slot(self._T, self._wv, rows.m, K, rows.Lv, self.C, rows.r,
+                                        R, self.A, self.Lw, x_hat, self.B, u_rx, y, Q, x, Rn,
+                                        P, costs)
         if status == _KERNEL_OK:
             diverged = False
         elif status == _KERNEL_REDO:
@@ -570,7 +568,7 @@ class LoopFilter:
         """R (lower triangular) with R Rᵀ = P for any symmetric PSD P, singular included
         (P = 0 is the usual start); eigenvalues above P_MAX are held at P_MAX. For
         creating and restoring a loop, not for the slot path (:func:`factor`)."""
-        return factor(P)
+        return np.ascontiguousarray(factor(P))
 
     def _bounded(self, x_hat, R, y, received, u_rx, predict):
         """The slot again on bounded inputs, with the bounds applied after each part."""

@@ -14,6 +14,8 @@ share a policy.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .channel import snr
@@ -34,14 +36,21 @@ from .policies import (
 from .scenario import Scenario
 
 
+@functools.lru_cache(maxsize=256)
+def _radio(p_max_dbm: float, noise_dbm: float, rate: float, blocklength: float) -> tuple:
+    """(P_max/σ², b/l, l) as the kernel takes them."""
+    return float(snr(1.0, p_max_dbm, noise_dbm)), float(rate), float(blocklength)
+
+
 def success(sc: Scenario, G, kernels=None):
     """κ(G) = 1 − ε(γ) of one plant, (M+N, L) from the CSI G (M+N, L)."""
     if kernels is None:
         return success_weights(sc, G)
     out = np.empty(G.shape)
-    kernels.success(np.ascontiguousarray(G, dtype=np.float64),
-                    float(snr(1.0, sc.p_max_dbm, sc.noise_dbm)), float(sc.rate),
-                    float(sc.blocklength), out)
+    scale, rate, blocklength = _radio(sc.p_max_dbm, sc.noise_dbm, sc.rate, sc.blocklength)
+    if not (G.flags.c_contiguous and G.dtype == np.float64):  # the slot path's CSI is
+        G = np.ascontiguousarray(G, dtype=np.float64)
+    kernels.success(G, scale, rate, blocklength, out)
     return out
 
 
@@ -147,8 +156,10 @@ class OnePlant:
         if k is not None:
             N = scheduled.shape[0]
             u = np.empty(N)
-            if k.subset_gain(self._G, self._H, np.ascontiguousarray(x_hat, dtype=np.float64),
-                             np.ascontiguousarray(scheduled), np.empty((N, N + 1)), u):
+            if not (x_hat.flags.c_contiguous and x_hat.dtype == np.float64):
+                x_hat = np.ascontiguousarray(x_hat, dtype=np.float64)
+            if k.subset_gain(self._G, self._H, x_hat, np.ascontiguousarray(scheduled),
+                             np.empty((N, N + 1)), u):
                 return u
         # the reference (raises where G_SS is singular)
         return np.where(scheduled, self.policy.controller.gain(x_hat[None], scheduled[None])[0],
