@@ -121,6 +121,39 @@ def test_standby_settings_name_another_instance():
                              "standby_for": ["a"]}).cluster.standby_for == ["a"]
 
 
+def test_the_view_of_the_tokens_goes_by_epoch():
+    """Who holds a plant: the highest epoch, then the smaller name; an instance's older
+    token that goes after its newer one came leaves the newer; a standby hears of a plant
+    lost only when no token of it is left and it has the plant's snapshot."""
+    from service.cluster import Cluster
+
+    c = Cluster(Settings(zenoh={"enabled": True}, cluster={
+        "instance": "b", "instances": ["a", "b", "c"], "standby_for": ["a"]}))
+    lost, over = [], []
+    c.on_lost, c.on_superseded = lost.append, over.append
+    c._notify = lambda fn, plant: fn(plant)  # no event loop here: at once
+    key = lambda i, e: OWNER_KEY.format(plant="p", instance=i, epoch=e)  # noqa: E731
+    c._token(key("a", 0), True)
+    c._token(key("c", 0), True)
+    assert c.holder("p") == "a"  # same epoch: the smaller name
+    c._token(key("c", 2), True)
+    c._token(key("c", 0), False)  # c's older token goes after its newer one came
+    assert c.holder("p") == "c" and c.held() == [("p", "c")]
+    c._token(key("c", 2), False)
+    c._token(key("a", 0), False)
+    assert c.holder("p") is None and lost == []  # no snapshot of p: nothing to take over
+    c._replicas["p"] = b"{}"
+    c._token(key("a", 0), True)
+    c._token(key("a", 0), False)
+    assert lost == ["p"]
+    # b serves q at epoch 1: a's epoch-0 token is no threat, c's epoch 2 is; a at epoch 1
+    # is (the same epoch, a smaller name)
+    c.epochs["q"] = 1
+    for inst, e in (("a", 0), ("c", 2), ("a", 1)):
+        c._token(OWNER_KEY.format(plant="q", instance=inst, epoch=e), True)
+    assert over == ["q", "q"] and c.superseded("q") == "c"
+
+
 def test_unsharded_replies_and_commands_carry_no_epoch():
     assert _cmd(3, -2.5) == b'{"slot": 3, "u": -2.5}'
     assert json.loads(_cmd(3, -2.5, 2)) == {"slot": 3, "u": -2.5, "epoch": 2}
