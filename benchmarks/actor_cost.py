@@ -2,20 +2,24 @@
 
 For every ``models/gca-*.onnx`` (or ``--models``), in one process: the median and p99 of
 one onnxruntime run (B = 1, one intra-op thread, ORT_SEQUENTIAL, the default graph
-optimisation, ``session.run`` on preallocated float32 feeds) of the old graph, the new
-graph and the unit — a fixed 95→300→200→100→55 MLP (Gemm, Relu; random weights, seed 0)
-— called in turn on the same states, so that all three see the same machine; then the
-same inside a loop that touches ``--touch-mb`` of memory between calls, as a service's
-slot does between two actor calls. Node counts: in the file, and run per call (after
-onnxruntime's graph optimisation). The old graph is the file named by the new one's
-``reexported_from_sha256``, found in the repository's history (or ``--old DIR``).
+optimisation) of the old graph, the new graph and the unit — a fixed 95→300→200→100→55
+MLP (Gemm, Relu; random weights, seed 0) — warm (blocks of calls of one session, the
+sessions in turn) and cold (call by call in turn, ``--touch-mb`` of memory rewritten
+before each call, as a service's slot does between two actor calls). Beside them, from
+the same run: the new graph and the unit through IOBinding (preallocated buffers), the
+actor's MLPs alone and a graph with only its inputs and outputs (where a call goes),
+onnxruntime's profiler by node group, and the new graph under other session options.
+Node counts: in the file, and run per call (after onnxruntime's graph optimisation).
+The old graph is the file named by the new one's ``reexported_from_sha256``, found in
+the repository's history (or ``--old DIR``).
 
 With ``--reexport`` the JSON reports of ``python -m training.reexport OLD --out NEW
---measure [--measure-episodes E]`` (J of old, new and the float64 actor, paired, and the
-schedules) join the result, and ``--md`` renders the page docs/results/actor-reexport.md.
+--measure`` (J of old, new and the float64 actor, paired, and the schedules) join the
+result, and ``--md`` renders the page docs/results/actor-reexport.md.
 
     python benchmarks/actor_cost.py [--models M.onnx ...] [--old DIR] [--runs 3000]
-        [--touch-mb 4] [--reexport REPORT.json ...] [--json out.json] [--md out.md]
+        [--cold-runs 1000] [--touch-mb 4] [--profile-runs 1000] [--options-runs 1000]
+        [--reexport REPORT.json ...] [--json out.json] [--md out.md]
 """
 
 from __future__ import annotations
@@ -40,12 +44,22 @@ ROOT = Path(__file__).resolve().parents[1]
 UNIT = (95, 300, 200, 100, 55)
 
 
-def session(model) -> ort.InferenceSession:
+def session(model, **options) -> ort.InferenceSession:
+    """One intra-op and one inter-op thread, ORT_SEQUENTIAL, as the service loads a model;
+    ``options``: SessionOptions attributes (a level by name), ``config`` entries."""
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.log_severity_level = 3
+    for k, v in options.items():
+        if k == "config":
+            for ck, cv in v.items():
+                opts.add_session_config_entry(ck, cv)
+        elif k == "graph_optimization_level":
+            opts.graph_optimization_level = getattr(ort.GraphOptimizationLevel, v)
+        else:
+            setattr(opts, k, v)
     src = model.SerializeToString() if isinstance(model, onnx.ModelProto) else str(model)
     return ort.InferenceSession(src, opts, providers=["CPUExecutionProvider"])
 
@@ -134,22 +148,215 @@ def states(sess: ort.InferenceSession, n: int = 64, seed: int = 0) -> list[dict]
     return out
 
 
-def timed(sessions: dict, feeds: dict, runs: int, warmup: int, touch: np.ndarray | None):
-    """Per-call times (µs) of each session, called in turn; ``touch`` is rewritten before
-    every call (cold caches)."""
-    times = {k: np.empty(runs) for k in sessions}
+class Caller:
+    """One way of calling a session at B = 1 on a list of feeds: ``session.run`` with a
+    feed dict (``bound=False``, as sim and the batch path do), or one IOBinding to
+    preallocated float32 buffers that each call copies the state into (``bound=True``)."""
+
+    def __init__(self, sess: ort.InferenceSession, feeds: list, bound: bool = False):
+        self.sess, self.feeds, self.bound = sess, feeds, bound
+        if bound:
+            self.bufs = {k: np.zeros_like(v) for k, v in feeds[0].items()}
+            self.io = sess.io_binding()
+            for k, b in self.bufs.items():
+                self.io.bind_cpu_input(k, b)
+            self.outs = []
+            for o in sess.get_outputs():
+                b = np.zeros([1, *o.shape[1:]], np.float32)
+                self.io.bind_output(o.name, "cpu", 0, np.float32, list(b.shape), b.ctypes.data)
+                self.outs.append(b)
+
+    def __call__(self, i: int):
+        f = self.feeds[i % len(self.feeds)]
+        if not self.bound:
+            return self.sess.run(None, f)
+        for k, b in self.bufs.items():
+            b[...] = f[k]
+        self.sess.run_with_iobinding(self.io)
+        return self.outs
+
+
+def _stats(t) -> dict:
+    t = np.asarray(t)
+    return {"median_us": float(np.median(t)), "p99_us": float(np.quantile(t, 0.99))}
+
+
+def timed(callers: dict, runs: int, block: int = 100, warm_blocks: int = 2) -> dict:
+    """Per-call times (µs) of each caller, warm: blocks of ``block`` calls of one caller,
+    the callers in turn block by block until each made ``runs`` timed calls (the first
+    ``warm_blocks`` rounds and the first tenth of every block untimed), so that each sees
+    its own weights in cache and all of them the same machine."""
+    times = {k: [] for k in callers}
+    r = 0
+    while min(len(t) for t in times.values()) < runs:
+        for k, c in callers.items():
+            for i in range(block):
+                t0 = time.perf_counter()
+                c(i)
+                dt = time.perf_counter() - t0
+                if r >= warm_blocks and i >= block // 10:
+                    times[k].append(dt * 1e6)
+        r += 1
+    return {k: _stats(t[:runs]) for k, t in times.items()}
+
+
+def timed_cold(callers: dict, runs: int, warmup: int, touch: np.ndarray) -> dict:
+    """Per-call times (µs), each caller called in turn call by call, ``touch`` rewritten
+    before every call (caches cold, as after a slot's other work)."""
+    times = {k: [] for k in callers}
     for i in range(warmup + runs):
-        for k, s in sessions.items():
-            f = feeds[k][i % len(feeds[k])]
-            if touch is not None:
-                touch += 1
+        for k, c in callers.items():
+            touch += 1
             t0 = time.perf_counter()
-            s.run(None, f)
+            c(i)
             dt = time.perf_counter() - t0
             if i >= warmup:
-                times[k][i - warmup] = dt * 1e6
-    return {k: {"median_us": float(np.median(t)), "p99_us": float(np.quantile(t, 0.99))}
-            for k, t in times.items()}
+                times[k].append(dt * 1e6)
+    return {k: _stats(t) for k, t in times.items()}
+
+
+# ---------------------------------------------------------------------- references
+def io_graph(sess: ort.InferenceSession) -> onnx.ModelProto:
+    """The actor's inputs and outputs and nothing between (a_com = csi, a_ctrl = u_prev):
+    what one call costs the binding and the run's bookkeeping."""
+    f = TensorProto.FLOAT
+
+    def vi(arg):
+        return helper.make_tensor_value_info(arg.name, f, ["B", *arg.shape[1:]])
+
+    nodes = [helper.make_node("Identity", ["csi"], ["a_com"]),
+             helper.make_node("Identity", ["u_prev"], ["a_ctrl"])]
+    graph = helper.make_graph(nodes, "io", [vi(i) for i in sess.get_inputs()],
+                              [vi(o) for o in sess.get_outputs()])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 9
+    return model
+
+
+def mlp_floor(path) -> onnx.ModelProto | None:
+    """The actor's trained layers alone (initializers ``actor.<branch>.<i>.weight``: Linear
+    → Gemm, LayerNorm, a Relu after each hidden layer; one input per branch at its trained
+    width), no features, cascade, prior or solver: what its MLPs cost. None when every
+    branch is a constant (only output biases stored)."""
+    m = onnx.load(str(path))
+    arrays = {i.name: i for i in m.graph.initializer if i.name.startswith("actor.")}
+    layers: dict = {}
+    for name, t in arrays.items():
+        parts = name.split(".")
+        if len(parts) == 4 and parts[3] == "weight" and parts[2].isdigit():
+            layers.setdefault(parts[1], {})[int(parts[2])] = tuple(t.dims)
+    nodes, inits, inputs, outputs = [], [], [], []
+    f = TensorProto.FLOAT
+    for branch, mods in sorted(layers.items()):
+        idx = sorted(mods)
+        if len(mods[idx[0]]) != 2 or sum(len(d) == 2 for d in mods.values()) < 2:
+            continue  # a constant branch: only its output layer
+        x = f"{branch}_in"
+        inputs.append(helper.make_tensor_value_info(x, f, ["B", mods[idx[0]][1]]))
+        lin = [i for i in idx if len(mods[i]) == 2]
+        for i in idx:
+            key = f"actor.{branch}.{i}"
+            w, b = arrays[f"{key}.weight"], arrays.get(f"{key}.bias")
+            inits += [w] + ([b] if b is not None else [])
+            y = f"{branch}_{i}"
+            if len(mods[i]) == 2:
+                nodes.append(helper.make_node("Gemm", [x, w.name, b.name], [y], transB=1))
+                x = y
+                if i != lin[-1] and (i + 1) not in mods:  # no LayerNorm after it
+                    nodes.append(helper.make_node("Relu", [x], [y + "r"]))
+                    x = y + "r"
+            else:
+                nodes.append(helper.make_node("LayerNormalization", [x, w.name, b.name], [y],
+                                              axis=-1, epsilon=1e-5))
+                nodes.append(helper.make_node("Relu", [y], [y + "r"]))
+                x = y + "r"
+        outputs.append(helper.make_tensor_value_info(x, f, ["B", mods[lin[-1]][0]]))
+    if not nodes:
+        return None
+    graph = helper.make_graph(nodes, "mlp", inputs, outputs, inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 9
+    return model
+
+
+def kappa_table_graph(path) -> onnx.ModelProto | None:
+    """The same actor written with κ̂ gathered from its table (training.export,
+    ``kappa="table"``), None when no live branch reads κ̂."""
+    from training.export import actor_graph
+    from training.reexport import rebuild
+
+    actor = rebuild(onnx.load(str(path)), Path(path).name)[0]
+    model = actor_graph(actor, kappa="table")[0]
+    return model if any(n.op_type == "Gather" for n in model.graph.node) else None
+
+
+def random_feeds(sess: ort.InferenceSession, n: int = 64) -> list[dict]:
+    rng = np.random.default_rng(1)
+    return [{i.name: rng.standard_normal((1, *i.shape[1:])).astype(np.float32)
+             for i in sess.get_inputs()} for _ in range(n)]
+
+
+# ---------------------------------------------------------------------- the profile
+GROUPS = {"Gemm": "MLP Gemm", "FusedGemm": "MLP Gemm", "LayerNormalization": "LayerNorm, Relu",
+          "Relu": "LayerNorm, Relu", "MatMul": "MatMul (VoI, solve, output)",
+          "Reshape": "shape (Reshape, Concat, Slice, Unsqueeze, Tile, Cast)",
+          "Concat": "shape (Reshape, Concat, Slice, Unsqueeze, Tile, Cast)",
+          "Slice": "shape (Reshape, Concat, Slice, Unsqueeze, Tile, Cast)",
+          "Unsqueeze": "shape (Reshape, Concat, Slice, Unsqueeze, Tile, Cast)",
+          "Tile": "shape (Reshape, Concat, Slice, Unsqueeze, Tile, Cast)",
+          "Cast": "shape (Reshape, Concat, Slice, Unsqueeze, Tile, Cast)",
+          "Erf": "κ̂ (Erf, Pow, Sqrt; Gather)", "Pow": "κ̂ (Erf, Pow, Sqrt; Gather)",
+          "Sqrt": "κ̂ (Erf, Pow, Sqrt; Gather)", "Gather": "κ̂ (Erf, Pow, Sqrt; Gather)"}
+OTHER = "element-wise (Add, Mul, Sub, Div, Log, Clip, Max, …)"
+
+
+def profile(path, runs: int, tmp: Path) -> dict:
+    """onnxruntime's profiler (``SessionOptions.enable_profiling``) over ``runs`` calls: the
+    median kernel time of every node summed by group, and the median run. The profiler
+    adds its own cost to every node; the shares, not the sums, are what it shows."""
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.log_severity_level = 3
+    opts.enable_profiling = True
+    opts.profile_file_prefix = str(tmp / "profile")
+    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    feeds = states(sess)
+    for i in range(runs):
+        sess.run(None, feeds[i % len(feeds)])
+    out = Path(sess.end_profiling())
+    events = json.loads(out.read_text())
+    out.unlink()
+    per_node, runs_us = {}, []
+    for e in events:
+        if e.get("cat") == "Node" and e["name"].endswith("_kernel_time"):
+            per_node.setdefault((e["args"]["op_name"], e["name"]), []).append(e["dur"])
+        elif e.get("cat") == "Session" and e["name"] == "model_run":
+            runs_us.append(e["dur"])
+    skip = runs // 10
+    groups: dict = {}
+    for (op, _), d in per_node.items():
+        g = groups.setdefault(GROUPS.get(op, OTHER), {"us": 0.0, "nodes": 0})
+        g["us"] += float(np.median(d[skip:]))
+        g["nodes"] += 1
+    total = sum(g["us"] for g in groups.values())
+    for g in groups.values():
+        g["share"] = g["us"] / total
+    return {"nodes": len(per_node), "node_sum_us": total,
+            "run_median_us": float(np.median(runs_us[skip:])), "groups": groups}
+
+
+# ---------------------------------------------------------------------- session options
+OPTIONS = {
+    "default (ORT_ENABLE_ALL)": {},
+    "ORT_ENABLE_EXTENDED": {"graph_optimization_level": "ORT_ENABLE_EXTENDED"},
+    "ORT_ENABLE_BASIC": {"graph_optimization_level": "ORT_ENABLE_BASIC"},
+    "no memory pattern": {"enable_mem_pattern": False},
+    "no CPU arena": {"enable_cpu_mem_arena": False},
+    "intra-op spinning off": {"config": {"session.intra_op.allow_spinning": "0"}},
+    "denormals as zero": {"config": {"session.set_denormal_as_zero": "1"}},
+}
 
 
 def machine() -> str:
@@ -175,6 +382,13 @@ def main(argv=None) -> int:
     p.add_argument("--runs", type=int, default=3000)
     p.add_argument("--cold-runs", type=int, default=1000)
     p.add_argument("--touch-mb", type=float, default=4.0)
+    p.add_argument("--profile-runs", type=int, default=1000,
+                   help="calls under onnxruntime's profiler per graph (0: none)")
+    p.add_argument("--options-runs", type=int, default=1000,
+                   help="calls of the new graph under each session option set (0: none)")
+    p.add_argument("--kappa-table", action="store_true",
+                   help="also time each actor written with κ̂ from its table (training."
+                        "export kappa='table'; needs torch)")
     p.add_argument("--reexport", type=Path, nargs="*", default=[],
                    help="reports of python -m training.reexport ... --measure")
     p.add_argument("--json", type=Path, default=None)
@@ -188,28 +402,54 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for path in a.models:
             old = old_graph(path, a.old, Path(tmp))
-            sess = {"unit": unit, "new": session(path)}
+            new = session(path)
+            feeds = states(new)
+            io = session(io_graph(new))
+            warm = {"unit": Caller(unit, unit_feeds), "unit bound": Caller(unit, unit_feeds, True)}
             if old is not None:
-                sess["old"] = session(old)
-            feeds = {"unit": unit_feeds, "new": states(sess["new"])}
-            if old is not None:
-                feeds["old"] = feeds["new"]
+                warm["old"] = Caller(session(old), feeds)
+            warm["new"] = Caller(new, feeds)
+            warm["new bound"] = Caller(new, feeds, True)
+            table_graph = kappa_table_graph(path) if a.kappa_table else None
+            if table_graph is not None:
+                warm["table"] = Caller(session(table_graph), feeds)
+            warm["io"] = Caller(io, feeds)
+            warm["io bound"] = Caller(io, feeds, True)
+            floor = mlp_floor(path)
+            if floor is not None:
+                fs = session(floor)
+                warm["mlp"] = Caller(fs, random_feeds(fs))
+            cold = {k: warm[k] for k in ("unit", "old", "new", "new bound") if k in warm}
             row = {"model": path.name, "nodes": {"new": node_counts(path)},
-                   "warm": timed(sess, feeds, a.runs, 200, None),
-                   "cold": timed(sess, feeds, a.cold_runs, 50, touch)}
+                   "warm": timed(warm, a.runs),
+                   "cold": timed_cold(cold, a.cold_runs, 50, touch)}
             if old is not None:
                 row["nodes"]["old"] = node_counts(old)
+            if floor is not None:
+                row["nodes"]["mlp"] = node_counts(floor)
+            if table_graph is not None:
+                row["nodes"]["table"] = node_counts(table_graph)
+            if a.options_runs:
+                opt = {"unit": Caller(unit, unit_feeds)}
+                opt.update({k: Caller(session(path, **v), feeds) for k, v in OPTIONS.items()})
+                row["options"] = timed(opt, a.options_runs)
+            if a.profile_runs:
+                row["profile"] = {k: profile(g, a.profile_runs, Path(tmp))
+                                  for k, g in (("old", old), ("new", path)) if g is not None}
             rows.append(row)
             print(_line(row), flush=True)
     res = {"machine": machine(),
            "onnxruntime": ort.__version__, "runs": a.runs, "cold_runs": a.cold_runs,
-           "touch_mb": a.touch_mb, "unit": "95→300→200→100→55 Gemm/Relu MLP", "rows": rows}
+           "touch_mb": a.touch_mb, "profile_runs": a.profile_runs,
+           "options_runs": a.options_runs,
+           "unit": "95→300→200→100→55 Gemm/Relu MLP", "rows": rows}
     res["reexport"] = []
     for r in a.reexport:  # file names only: the reports name where they were run
         rep = json.loads(r.read_text())
         rep["model"], rep["out"] = Path(rep["model"]).name, Path(rep["out"]).name
         res["reexport"].append(rep)
     print(table(res))
+    print(split_table(res))
     if a.json:
         a.json.write_text(json.dumps(res, indent=1) + "\n")
     if a.md:
@@ -218,33 +458,99 @@ def main(argv=None) -> int:
 
 
 def _line(row) -> str:
-    w, c = row["warm"], row["cold"]
+    w = row["warm"]
     old = w.get("old", {}).get("median_us", float("nan"))
     return (f"{row['model']}: old {old:.1f} µs, new {w['new']['median_us']:.1f} µs, "
-            f"unit {w['unit']['median_us']:.1f} µs; cold new {c['new']['median_us']:.1f} µs")
+            f"bound {w['new bound']['median_us']:.1f} µs, unit {w['unit']['median_us']:.1f} "
+            f"µs")
+
+
+def _mp(d, k) -> str:
+    return f"{d[k]['median_us']:.0f} / {d[k]['p99_us']:.0f}" if k in d else "—"
+
+
+def _x(d, a, b) -> str:
+    return f"{d[a]['median_us'] / d[b]['median_us']:.2f}" if a in d and b in d else "—"
 
 
 def table(res) -> str:
-    """Markdown: per model, nodes run, warm and cold median / p99 (µs), and × the unit."""
-    head = ("| model | nodes run old → new | warm old | warm new | new / old | unit | "
-            "new / unit | cold old | cold new | cold unit |\n|---|---|---:|---:|---:|---:|"
-            "---:|---:|---:|---:|")
-    lines = [head]
+    """Markdown: per model, nodes run, warm median / p99 (µs) of old and new, × the unit,
+    and the same called in turn with cold caches."""
+    lines = ["| model | nodes run old → new | warm old | warm new | new / old | unit | "
+             "old × unit | new × unit | cold old | cold new | cold unit | cold new × unit |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["rows"]:
         w, c, n = r["warm"], r["cold"], r["nodes"]
-
-        def mp(d, k):
-            return f"{d[k]['median_us']:.0f} / {d[k]['p99_us']:.0f}" if k in d else "—"
-
-        ratio = (f"{w['new']['median_us'] / w['old']['median_us']:.2f}" if "old" in w
-                 else "—")
         lines.append(
             f"| {r['model']} | {n.get('old', {}).get('run', '—')} → {n['new']['run']} | "
-            f"{mp(w, 'old')} | {mp(w, 'new')} | {ratio} | {mp(w, 'unit')} | "
-            f"{w['new']['median_us'] / w['unit']['median_us']:.1f} | {mp(c, 'old')} | "
-            f"{mp(c, 'new')} | {mp(c, 'unit')} |")
+            f"{_mp(w, 'old')} | {_mp(w, 'new')} | {_x(w, 'new', 'old')} | {_mp(w, 'unit')} | "
+            f"{_x(w, 'old', 'unit')} | {_x(w, 'new', 'unit')} | {_mp(c, 'old')} | "
+            f"{_mp(c, 'new')} | {_mp(c, 'unit')} | {_x(c, 'new', 'unit')} |")
     return "\n".join(lines)
 
+
+def split_table(res) -> str:
+    """Markdown: where a warm call of the new graph goes — its MLPs alone, the binding with
+    nothing computed, the rest — and the same calls through IOBinding."""
+    lines = ["| model | new | its MLPs alone | nodes | io only | rest | new, IOBinding | "
+             "io only, IOBinding | unit, IOBinding | new × unit, both IOBinding | "
+             "MLPs × unit |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in res["rows"]:
+        w = r["warm"]
+        med = {k: v["median_us"] for k, v in w.items()}
+        rest = med["new"] - med.get("mlp", 0.0) - med["io"]
+        lines.append(
+            f"| {r['model']} | {med['new']:.0f} | "
+            f"{med['mlp']:.0f} | {r['nodes']['mlp']['run']} | " if "mlp" in med else
+            f"| {r['model']} | {med['new']:.0f} | — (constant branches) | — | ")
+        lines[-1] += (f"{med['io']:.0f} | {rest:.0f} | {med['new bound']:.0f} | "
+                      f"{med['io bound']:.0f} | {med['unit bound']:.0f} | "
+                      f"{_x(w, 'new bound', 'unit bound')} | {_x(w, 'mlp', 'unit')} |")
+    return "\n".join(lines)
+
+
+def profile_table(res) -> str:
+    groups = ["MLP Gemm", "LayerNorm, Relu", "MatMul (VoI, solve, output)",
+              "κ̂ (Erf, Pow, Sqrt; Gather)", OTHER,
+              "shape (Reshape, Concat, Slice, Unsqueeze, Tile, Cast)"]
+    lines = ["| model | graph | nodes | " + " | ".join(groups) + " |",
+             "|---|---|---:|" + "---:|" * len(groups)]
+    for r in res["rows"]:
+        for k, pr in r.get("profile", {}).items():
+            cells = []
+            for gname in groups:
+                g = pr["groups"].get(gname)
+                cells.append(f"{100 * g['share']:.0f} % ({g['nodes']})" if g else "—")
+            lines.append(f"| {r['model']} | {k} | {pr['nodes']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def kappa_table_table(res) -> str:
+    lines = ["| model | nodes run erf → table | erf (new) | table | table / erf |",
+             "|---|---|---:|---:|---:|"]
+    for r in res["rows"]:
+        w, n = r["warm"], r["nodes"]
+        if "table" in w:
+            lines.append(f"| {r['model']} | {n['new']['run']} → {n['table']['run']} | "
+                         f"{_mp(w, 'new')} | {_mp(w, 'table')} | {_x(w, 'table', 'new')} |")
+    return "\n".join(lines)
+
+
+def options_table(res) -> str:
+    names = list(OPTIONS)
+    lines = ["| model | unit | " + " | ".join(names) + " |",
+             "|---|---:|" + "---:|" * len(names)]
+    for r in res["rows"]:
+        o = r.get("options")
+        if not o:
+            continue
+        base = o[names[0]]["median_us"]
+        cells = [f"{o[names[0]]['median_us']:.0f}"] + [
+            f"{o[k]['median_us'] / base:.2f}" for k in names[1:]]
+        lines.append(f"| {r['model']} | {o['unit']['median_us']:.0f} | " + " | ".join(cells)
+                     + " |")
+    return "\n".join(lines)
 
 
 def _pm(d) -> str:
@@ -298,13 +604,18 @@ def page(res: dict) -> str:
     reports = sorted(res["reexport"], key=lambda r: scale(r["out"]))
     eps = sorted({r["measure"]["schedules"]["new_old"]["episodes"] for r in reports})
     out = [
-        "# The shipped actors re-exported with the written graph",
+        "# The shipped actors: their graphs and the cost of one call",
         "",
         f"Generated by `benchmarks/actor_cost.py` (commands below) on {res['machine']},",
         f"onnxruntime {res['onnxruntime']}, from the reports of",
-        "`python -m training.reexport OLD --out NEW --measure [--measure-episodes E]`.",
-        "Same parameters, no retraining; OLD is the file each model was re-exported from",
-        "(metadata `reexported_from_sha256`).",
+        "`python -m training.reexport OLD --out NEW --measure`. Same parameters, no",
+        "retraining; OLD is the file each model was re-exported from (metadata",
+        "`reexported_from_sha256`). OLD solved the `turns` system by the actor's unrolled",
+        "Newton–Schulz steps and took the `turns` mask from κ̂; NEW solves it with",
+        "onnxruntime's batched Inverse (one node, operator domain com.microsoft, metadata",
+        "`solver` inverse:jacobi) and takes the mask from the largest gain against the",
+        "torch actor's κ̂ = ½ threshold. The actors without `turns` are written to the same",
+        "graph as before.",
         "",
         "## The re-export's checks and node counts",
         "",
@@ -323,23 +634,59 @@ def page(res: dict) -> str:
         "The float64 actor is the rebuilt torch actor run in float64 on the graphs' float32",
         "inputs, with the same κ, matching and masking: what either graph computes without",
         "float32 rounding. Where a schedule differs it is a near-tie of the max-weight",
-        "matching that float32 rounding of a_com decides: the last two columns give, on the",
+        "matching that float32 rounding of a_com decides; the last two columns give, on the",
         "same states (the old model's rollouts), how often the two graphs choose the same",
-        "matching and how often the old graph chooses the float64 actor's. Once a schedule",
-        "differs the episode's packets and costs differ, so the paired differences there",
-        "are those of two equally good tie-breaks, not zero.",
+        "matching and how often the old graph chooses the float64 actor's.",
         "",
         "## Cost of one call (B = 1)",
         "",
-        f"onnxruntime `session.run`, one intra-op thread, ORT_SEQUENTIAL; {res['runs']} calls",
-        "of each after 200 warm-up calls (warm), then "
-        f"{res['cold_runs']} calls with {res['touch_mb']:g} MB",
-        "rewritten before each (cold); old, new and the unit called in turn on the same",
-        "states. µs, median / p99. The unit: " + res["unit"] + ".",
-        "Other work shared the machine while this ran: compare the columns of one row",
-        "(the same calls, in turn), not figures across rows or runs.",
+        "onnxruntime, one intra-op and one inter-op thread, ORT_SEQUENTIAL, the default graph",
+        f"optimisation. Warm: {res['runs']} timed calls of each, in blocks of 100 calls of one",
+        "session, the sessions in turn block by block (each sees its own weights in cache,",
+        "all see the same machine). Cold: "
+        f"{res['cold_runs']} calls of each in turn call by call with {res['touch_mb']:g} MB",
+        "rewritten before each call, as a slot's other work does. `session.run` with a feed",
+        "dict unless IOBinding is named. µs, median / p99. The unit: " + res["unit"] + ".",
+        "Other work shared the machine while this ran: compare the columns of one row, not",
+        "figures across rows or runs.",
         "",
         table(res),
+        "",
+        "### Where a warm call goes",
+        "",
+        "*its MLPs alone*: the actor's trained Gemm / LayerNorm / Relu layers at their trained",
+        "widths, fed one random vector per branch (no features, cascade, prior or solver);",
+        "*io only*: a graph with the actor's inputs and outputs and two Identity nodes, what",
+        "the binding and the run's bookkeeping cost; *rest* = new − MLPs − io only: the",
+        "features, the cascade, the prior, the solver and the output algebra. IOBinding: the",
+        "inputs bound once to preallocated float32 buffers that each call copies the state",
+        "into (included in the time), the outputs bound to preallocated buffers.",
+        "",
+        split_table(res),
+        "",
+        "### onnxruntime's profiler",
+        "",
+        f"`SessionOptions.enable_profiling`, {res['profile_runs']} calls: the median kernel",
+        "time of every node, summed by group, as a share of their sum (nodes in brackets).",
+        "The profiler adds a cost of its own to every node, so small nodes weigh more here",
+        "than in the timings above.",
+        "",
+        profile_table(res),
+        "",
+        "### κ̂ from a table",
+        "",
+        "The same actors written with `kappa=\"table\"` (training.export: κ̂ gathered from",
+        "2^16 cells of ln g, within 5.7e-05 of 1 − ε(γ); the erf chain is within 1e-06),",
+        "timed in the same warm blocks. No file ships it.",
+        "",
+        kappa_table_table(res),
+        "",
+        "### Session options",
+        "",
+        f"The new graph under each option set, {res['options_runs']} warm calls each in",
+        "blocks, with the unit beside: the default's median µs, the others as a ratio to it.",
+        "",
+        options_table(res),
         "",
         "## Commands",
         "",
@@ -347,14 +694,13 @@ def page(res: dict) -> str:
         "d=$(mktemp -d)",
         "for m in L4-N5-M6 L5-N5-M5 L8-N10-M12 L10-N10-M10 L12-N15-M18 L15-N15-M15 "
         "L20-N20-M20; do",
-        "  git show ad47712:models/gca-$m.onnx > $d/gca-$m.onnx",
-        "  nice -n 15 .venv/bin/python -m training.reexport $d/gca-$m.onnx "
+        "  git show 6712e7a:models/gca-$m.onnx > $d/gca-$m.onnx",
+        "  nice -n 19 .venv/bin/python -m training.reexport $d/gca-$m.onnx "
         "--out models/gca-$m.onnx --measure > $d/$m.json",
-        "  nice -n 15 .venv/bin/python -m training.reexport $d/gca-$m.onnx "
-        "--out models/gca-$m.onnx --measure --measure-episodes 500 > $d/$m-500.json",
         "done",
-        "nice -n 5 .venv/bin/python benchmarks/actor_cost.py --old $d --reexport $d/*.json "
-        "--json docs/results/actor-reexport.json --md docs/results/actor-reexport.md",
+        "nice -n 19 .venv/bin/python benchmarks/actor_cost.py --old $d --kappa-table "
+        "--reexport $d/*.json --json docs/results/actor-reexport.json "
+        "--md docs/results/actor-reexport.md",
         "```",
         "",
     ]
