@@ -168,13 +168,16 @@ channels:
       elsewhere, when the instance stops, and by zenoh when its session ends (a killed
       or partitioned instance). Every instance follows the tokens (a liveliness
       subscriber with history): the owner of a plant is the holder of the highest epoch.
+      A plant deleted on its owner: the owner declares the token with the epoch chunk
+      `retired` (for 10 s) before its plant token goes, and a standby drops the plant's
+      snapshot instead of taking it over.
     parameters:
       plant:
         $ref: '#/components/parameters/plant'
       instance:
         $ref: '#/components/parameters/instance'
       epoch:
-        description: The plant's epoch on that instance, an integer ≥ 0.
+        description: The plant's epoch on that instance, an integer ≥ 0, or `retired`.
     messages:
       token:
         $ref: '#/components/messages/livelinessToken'

@@ -48,6 +48,8 @@ log = logging.getLogger("service.cluster")
 OWNER_KEY = "wncs/@owner/{plant}/{instance}/{epoch}"
 INSTANCE_KEY = "wncs/@instance/{instance}"
 STATE_KEY = "wncs/@state/{instance}/{plant}"
+RETIRED = "retired"  # the epoch chunk of the token that says a plant was deleted
+RETIRED_S = 10.0  # how long that token stays (the standbys have long seen it by then)
 CLUSTER_KEYS = (OWNER_KEY, INSTANCE_KEY, STATE_KEY)  # in openapi/asyncapi.yaml, both ways
 _PLANT = re.compile(PLANT_ID)
 
@@ -98,6 +100,7 @@ class Cluster:
         self._held: dict[str, dict[str, int]] = {}
         self._urls: dict[str, str] = {self.name: self.url}
         self._tokens: dict[str, tuple[int, object]] = {}  # plant -> (epoch, token)
+        self._retired: dict[str, object] = {}  # plant -> its 'retired' token (deleted)
         self.epochs: dict[str, int] = {}  # the epoch of each plant this instance serves
         self._replicas: dict[str, bytes] = {}  # plant -> latest snapshot (standby), _lock
         self._since: dict[str, int] = {}
@@ -156,13 +159,14 @@ class Cluster:
         ]
 
     def stop(self) -> None:
-        for d in [*(t for _, t in self._tokens.values()), *self._pubs.values(),
-                  *reversed(self._decl)]:
+        for d in [*(t for _, t in self._tokens.values()), *self._retired.values(),
+                  *self._pubs.values(), *reversed(self._decl)]:
             try:
                 d.undeclare()
             except Exception:  # already gone with the session
                 pass
         self._tokens, self._pubs, self._decl, self._session = {}, {}, [], None
+        self._retired = {}
 
     def claim(self, plant_id: str, epoch: int | None = None) -> None:
         """Declare this instance the owner of ``plant_id`` at ``epoch`` (default: the one
@@ -170,6 +174,9 @@ class Cluster:
         if self._session is None:
             return
         epoch = self.epochs.get(plant_id, 0) if epoch is None else epoch
+        gone = self._retired.pop(plant_id, None)  # created again after a delete
+        if gone is not None:
+            _undeclare(gone)
         old = self._tokens.get(plant_id)
         self.epochs[plant_id] = epoch
         if old is not None and old[0] == epoch:
@@ -191,14 +198,31 @@ class Cluster:
             _undeclare(old[1])
 
     def retire(self, plant_id: str) -> None:
-        """A deleted plant: its standby drops its snapshot (a zenoh delete on its state
-        key, before the token goes, so that the token's end is not read as a failure)."""
-        if self._session is not None and self.sharded:
+        """A deleted plant: its standby drops its snapshot, so that the end of its token is
+        not read as a failure. The token ``wncs/@owner/{plant}/{instance}/retired`` is
+        declared before the plant's token goes: tokens of one session reach a liveliness
+        subscriber in the order they were declared and undeclared, which a put on the
+        state key (also sent, a zenoh delete) does not promise beside them."""
+        if self._session is not None and self.sharded and plant_id in self._tokens:
             try:
                 self._session.delete(STATE_KEY.format(instance=self.name, plant=plant_id))
+                tok = self._session.liveliness().declare_token(
+                    OWNER_KEY.format(plant=plant_id, instance=self.name, epoch=RETIRED))
             except Exception:  # the session may be closing
-                pass
+                tok = None
+            if tok is not None:
+                old = self._retired.pop(plant_id, None)
+                if old is not None:
+                    _undeclare(old)
+                self._retired[plant_id] = tok
+                if self._loop is not None:
+                    self._loop.call_later(RETIRED_S, self._unretire, plant_id, tok)
         self.release(plant_id)
+
+    def _unretire(self, plant_id: str, tok) -> None:
+        if self._retired.get(plant_id) is tok:
+            del self._retired[plant_id]
+            _undeclare(tok)
 
     # ------------------------------------------------------------------ failover
     def replicate(self, ctl, now: bool = False) -> None:
@@ -300,11 +324,16 @@ class Cluster:
         if len(parts) != 5:
             return
         plant, instance = parts[2], parts[3]
+        if instance == self.name:
+            return
+        if parts[4] == RETIRED:  # the plant was deleted: nothing to take over
+            if put and instance in self.standby_for:
+                with self._lock:
+                    self._replicas.pop(plant, None)
+            return
         try:
             epoch = int(parts[4])
         except ValueError:
-            return
-        if instance == self.name:
             return
         with self._lock:
             holders = self._held.setdefault(plant, {})

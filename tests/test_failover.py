@@ -146,6 +146,12 @@ def test_the_view_of_the_tokens_goes_by_epoch():
     c._token(key("a", 0), True)
     c._token(key("a", 0), False)
     assert lost == ["p"]
+    # a deleted plant: its owner's 'retired' token comes before its token goes
+    c._replicas["p"] = b"{}"
+    c._token(key("a", 0), True)
+    c._token(key("a", "retired"), True)
+    c._token(key("a", 0), False)
+    assert lost == ["p"] and c.replicas() == [] and c.holder("p") is None
     # b serves q at epoch 1: a's epoch-0 token is no threat, c's epoch 2 is; a at epoch 1
     # is (the same epoch, a smaller name)
     c.epochs["q"] = 1
