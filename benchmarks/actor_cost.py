@@ -290,6 +290,23 @@ def kappa_table_graph(path) -> onnx.ModelProto | None:
     return model if any(n.op_type == "Gather" for n in model.graph.node) else None
 
 
+def int8_floor(floor: onnx.ModelProto, feeds: list, tmp: Path):
+    """The MLPs with int8 weights (onnxruntime.quantization.quantize_dynamic, activations
+    quantised per call) and the largest difference of its outputs from the float32 MLPs',
+    relative to each output's largest magnitude, over ``feeds``."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    src, dst = tmp / "mlp.onnx", tmp / "mlp-int8.onnx"
+    onnx.save(floor, str(src))
+    quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8)
+    f32, q = session(floor), session(dst)
+    diff = 0.0
+    for f in feeds:
+        for a, b in zip(f32.run(None, f), q.run(None, f), strict=True):
+            diff = max(diff, float(np.abs(a - b).max() / max(np.abs(a).max(), 1e-30)))
+    return q, diff
+
+
 def random_feeds(sess: ort.InferenceSession, n: int = 64) -> list[dict]:
     rng = np.random.default_rng(1)
     return [{i.name: rng.standard_normal((1, *i.shape[1:])).astype(np.float32)
@@ -419,6 +436,8 @@ def main(argv=None) -> int:
             if floor is not None:
                 fs = session(floor)
                 warm["mlp"] = Caller(fs, random_feeds(fs))
+                q, q_diff = int8_floor(floor, warm["mlp"].feeds, Path(tmp))
+                warm["mlp int8"] = Caller(q, warm["mlp"].feeds)
             cold = {k: warm[k] for k in ("unit", "old", "new", "new bound") if k in warm}
             row = {"model": path.name, "nodes": {"new": node_counts(path)},
                    "warm": timed(warm, a.runs),
@@ -427,6 +446,7 @@ def main(argv=None) -> int:
                 row["nodes"]["old"] = node_counts(old)
             if floor is not None:
                 row["nodes"]["mlp"] = node_counts(floor)
+                row["mlp_int8_max_rel_diff"] = q_diff
             if table_graph is not None:
                 row["nodes"]["table"] = node_counts(table_graph)
             if a.options_runs:
@@ -494,8 +514,8 @@ def split_table(res) -> str:
     nothing computed, the rest — and the same calls through IOBinding."""
     lines = ["| model | new | its MLPs alone | nodes | io only | rest | new, IOBinding | "
              "io only, IOBinding | unit, IOBinding | new × unit, both IOBinding | "
-             "MLPs × unit |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "MLPs × unit | MLPs, int8 weights | its outputs' max rel diff |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["rows"]:
         w = r["warm"]
         med = {k: v["median_us"] for k, v in w.items()}
@@ -506,7 +526,9 @@ def split_table(res) -> str:
             f"| {r['model']} | {med['new']:.0f} | — (constant branches) | — | ")
         lines[-1] += (f"{med['io']:.0f} | {rest:.0f} | {med['new bound']:.0f} | "
                       f"{med['io bound']:.0f} | {med['unit bound']:.0f} | "
-                      f"{_x(w, 'new bound', 'unit bound')} | {_x(w, 'mlp', 'unit')} |")
+                      f"{_x(w, 'new bound', 'unit bound')} | {_x(w, 'mlp', 'unit')} | "
+                      + (f"{med['mlp int8']:.0f} | {r['mlp_int8_max_rel_diff']:.1g} |"
+                         if "mlp int8" in med else "— | — |"))
     return "\n".join(lines)
 
 
@@ -660,7 +682,10 @@ def page(res: dict) -> str:
         "the binding and the run's bookkeeping cost; *rest* = new − MLPs − io only: the",
         "features, the cascade, the prior, the solver and the output algebra. IOBinding: the",
         "inputs bound once to preallocated float32 buffers that each call copies the state",
-        "into (included in the time), the outputs bound to preallocated buffers.",
+        "into (included in the time), the outputs bound to preallocated buffers. *MLPs, int8",
+        "weights*: the same MLPs through onnxruntime's dynamic quantisation (int8 weights,",
+        "activations quantised per call), with the largest difference of their outputs from",
+        "the float32 MLPs' relative to each output's largest value; no shipped file uses it.",
         "",
         split_table(res),
         "",
