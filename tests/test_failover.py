@@ -327,6 +327,54 @@ def test_replicated_snapshots_are_the_persisted_ones_with_epoch_and_owner(pair, 
     assert got[1] == {**want, "epoch": 0, "owner": "a"}
 
 
+def test_state_files_keep_the_epoch_and_a_returning_owner_does_not_claim(tmp_path):
+    """b takes p1 over and writes it to its state directory with its epoch and its name;
+    restarted, b serves p1 again at that epoch though the rule gives p1 to a; a, restarted
+    from its own older file while b holds p1, does not claim it (a 307 to b)."""
+    port = free_port()
+    router = _router(port)
+    dirs = {n: tmp_path / n for n in "ab"}
+
+    def inst(n):
+        return make_app(policy=POLICY, state={"every": S, "dir": str(dirs[n])},
+                        cluster={"instance": n, "instances": ["a", "b"],
+                                 "url": f"http://{n}.test:80", "assign": {"p1": "a"},
+                                 "standby_for": ["a"] if n == "b" else []},
+                        zenoh={"enabled": True, "mode": "client",
+                               "connect": [f"tcp/127.0.0.1:{port}"]})
+    try:
+        a = TestClient(inst("a")).__enter__()
+        with TestClient(inst("b")) as b:
+            assert a.put("/v1/plants/p1", json=SPEC).status_code == 200
+            rng = np.random.default_rng(5)
+            for s in range(S + 1):
+                assert a.post("/v1/plants/p1/step",
+                              json={"slot": s, "csi": csi_rows(rng, D, L)}).status_code == 200
+            _wait(lambda: "p1" in _replicas(b), what="p1's snapshot on b")
+            a_front = a.app.state.svc.zenoh
+            a_front._cluster._session = None  # a's session ends, nothing undeclared by hand
+            a_front.session.close()
+            _wait(lambda: b.app.state.svc.cluster.epochs.get("p1") == 1, what="b took p1")
+            assert b.app.state.svc.store.flush()
+            saved = json.loads((dirs["b"] / "p1.json").read_text())
+            assert (saved["epoch"], saved["owner"], saved["state"]["slot"]) == (1, "b", S - 1)
+            try:
+                a.__exit__(None, None, None)
+            except Exception:  # its session is gone already
+                pass
+        assert json.loads((dirs["a"] / "p1.json").read_text())["epoch"] == 0
+        with TestClient(inst("b")) as b:
+            assert b.app.state.svc.cluster.epochs["p1"] == 1
+            r = b.post("/v1/plants/p1/step", json={"slot": S + 5, "csi": csi_rows(rng, D, L)})
+            assert r.status_code == 200 and r.json()["epoch"] == 1
+            with TestClient(inst("a")) as a:
+                assert "p1" not in a.app.state.svc.plants
+                r = a.get("/v1/plants/p1/state", follow_redirects=False)
+                assert r.status_code == 307 and r.headers["location"].startswith("http://b.")
+    finally:
+        router.close()
+
+
 # ------------------------------------------------------------------ the ACL template
 @pytest.mark.parametrize("instance_rules", [True, False])
 def test_a_cluster_behind_the_template_acl(tmp_path, instance_rules):
