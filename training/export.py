@@ -55,6 +55,9 @@ MASK = "turn_mask"  # the ``turns`` output's actuator mask (B, N), a named tenso
 DEAD_KEY = "dead_branches"  # metadata: branches whose output layer is zero (not stored)
 SCALES_KEY = "input_scales"  # metadata: the input scales, when no live branch holds them
 KAPPA_KEY = "kappa_hat"  # metadata: how the graph computes κ̂ and its bound against 1 − ε(γ)
+KAPPA_FORMS = ("erf", "table")  # κ̂ by its erf chain (shipped) or gathered from a table
+SOLVERS = ("newton_schulz", "inverse")  # the subset/turns solve
+ORT_DOMAIN = "com.microsoft"  # onnxruntime's contrib operators (Inverse)
 LN10, LN2 = math.log(10.0), math.log(2.0)
 FOLD_LIMIT = 1 << 16
 """Extra weights (floats) a linear form may cost to save run-time nodes: the symlog split
@@ -78,9 +81,6 @@ def git_commit(root=None) -> str:
 
 
 # ---------------------------------------------------------------------- κ̂ by table
-KAPPA_FORMS = ("erf", "table")
-SOLVERS = ("newton_schulz", "inverse")
-ORT_DOMAIN = "com.microsoft"  # onnxruntime's contrib operators (Inverse)
 KAPPA_CELLS = 1 << 16
 """Cells of the κ̂ table over the gains where 1 − ε(γ) rises from 10⁻⁹ to 1 − 10⁻⁹."""
 KAPPA_TAIL = 1e-9
