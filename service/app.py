@@ -48,7 +48,7 @@ def build_services(settings: Settings) -> Services:
         model_default=settings.model.default, loss_rates_file=settings.model.loss_rates,
         models=models, metrics=metrics, slot_ms=settings.slot.slot_ms,
     )
-    cluster = Cluster(settings)
+    cluster = Cluster(settings, metrics)
     default = None
     if cluster.owns("default"):  # sharded, the plant default lives on one instance
         default_cfg = PlantConfig(scenario=settings.scenario, policy=settings.policy,

@@ -82,8 +82,9 @@ def default_url(host: str, port: int) -> str:
 class Cluster:
     """This instance's place in the cluster: the rule, and the view of the tokens."""
 
-    def __init__(self, settings: Settings):
+    def __init__(self, settings: Settings, metrics=None):
         c = settings.cluster
+        self.metrics = metrics  # service.metrics.Metrics: takeovers, step-downs, epochs
         self.name = c.instance
         self.instances = tuple(c.instances) or (c.instance,)
         self.assign = dict(c.assign)
@@ -178,6 +179,10 @@ class Cluster:
         if gone is not None:
             _undeclare(gone)
         old = self._tokens.get(plant_id)
+        if self.metrics is not None and self.sharded:
+            if epoch > self.epochs.get(plant_id, 0):  # a higher epoch than it had: taken over
+                self.metrics.takeovers.labels(plant_id).inc()
+            self.metrics.epoch.labels(plant_id).set(epoch)
         self.epochs[plant_id] = epoch
         if old is not None and old[0] == epoch:
             return
@@ -188,6 +193,10 @@ class Cluster:
 
     def release(self, plant_id: str) -> None:
         """No longer announce ``plant_id`` (deleted, or served by another instance now)."""
+        if self.metrics is not None and plant_id in self.epochs:
+            if self.superseded(plant_id) is not None:  # another serves it: a step-down
+                self.metrics.stepdowns.labels(plant_id).inc()
+            self.metrics.epoch.remove_by_labels({"plant": plant_id})
         old = self._tokens.pop(plant_id, None)
         self.epochs.pop(plant_id, None)
         self._since.pop(plant_id, None)

@@ -136,6 +136,20 @@ class Metrics:
             "wncs_step_batch_size", "Step requests stepped together (one actor run a model)",
             buckets=(1, 2, 4, 8, 16, 32, 64), registry=r,
         )
+        # scale-out failover (sharded only; docs/service.md, Scale-out): kept when the plant
+        # goes from this instance, which a step-down is
+        self.takeovers = Counter(
+            "wncs_plant_takeovers_total", "Plants this instance took over from an owner that went "
+            "(standby)", ["plant"], registry=r,
+        )
+        self.stepdowns = Counter(
+            "wncs_plant_stepdowns_total", "Plants this instance stopped serving because another "
+            "serves them at a higher epoch", ["plant"], registry=r,
+        )
+        self.epoch = Gauge(
+            "wncs_plant_epoch", "The epoch at which this instance serves the plant",
+            ["plant"], registry=r,
+        )
         self._per_plant: dict[str, tuple] = {}
 
     def forget(self, plant_id: str) -> None:
