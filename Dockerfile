@@ -46,7 +46,7 @@ sys.exit(0 if kernels.warm(kernels.DEFAULT_CACHE) else f'slot kernels: {kernels.
     /opt/venv/bin/pip uninstall -y -q pip setuptools wheel 2>/dev/null || true; \
     rm -rf /tmp/wheels
 
-FROM ${BASE_IMAGE}
+FROM ${BASE_IMAGE} AS runtime
 LABEL org.opencontainers.image.title="wncs-edge" \
       org.opencontainers.image.description="Edge controller for wireless networked control systems: HTTP /step (8000) and zenoh (7447)"
 RUN set -eu; \
@@ -77,3 +77,14 @@ HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
   CMD ["python", "-c", "import sys, urllib.request as u; sys.exit(0 if u.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status == 200 else 1)"]
 STOPSIGNAL SIGTERM
 CMD ["python", "-m", "service"]
+
+# The simulator harness (python -m sim) on top of the runtime image, for deploy/compose.yaml:
+#   docker build --target sim -t wncs-edge-sim .
+# sim/ needs nothing the runtime image lacks (numpy, gymnasium, zenoh, the scenarios).
+FROM runtime AS sim
+COPY sim sim
+RUN python -c "import sim.transports, sim.harness"
+CMD ["python", "-m", "sim", "run", "--help"]
+
+# The default target stays the runtime image (docker build . and scripts/docker-smoke).
+FROM runtime

@@ -1,0 +1,181 @@
+"""deploy/compose.yaml (docs/service.md, Scale-out): one zenoh router, instances a and b
+standing by for each other, the simulator harness driving 40 plants by key through the
+router, Prometheus scraping both instances (deploy/prometheus.yml), and the Dockerfile's
+``sim`` stage.
+
+Without a Docker engine and compose: the file is read and every command checked against
+the CLI it runs (the service's flags parsed into its settings, the simulator's flags in
+``python -m sim run --help``), the addresses against each other. Slow: the same topology
+as processes on loopback, each process the compose service's command with its host names
+and ports mapped to loopback ones (fewer plants and slots, unpaced), and the trajectory of
+the run compared with the in-process one of the same seed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from urllib.parse import urlparse
+
+import pytest
+import yaml
+from service_helpers import ROOT, free_port
+from test_scale_out import _get, _ready, _stop, _wait
+
+from service.__main__ import settings_from
+from service.cluster import owner_by_rule
+
+COMPOSE = ROOT / "deploy" / "compose.yaml"
+PROMETHEUS = ROOT / "deploy" / "prometheus.yml"
+INSTANCES = {"instance-a": "a", "instance-b": "b"}
+POLICY = "aoi_greedy+lqr"  # no model: the instances start fast (slow test)
+
+
+def _services():
+    return yaml.safe_load(COMPOSE.read_text())["services"]
+
+
+def _image_env() -> dict[str, str]:
+    """The runtime image's ENV (the Dockerfile's runtime stage), as the containers see it."""
+    text = (ROOT / "Dockerfile").read_text()
+    block = re.search(r"^ENV (.*?)(?=^\S)", text.split("AS runtime", 1)[1], re.S | re.M)
+    env = {}
+    for k, v in re.findall(r"(\w+)=('[^']*'|\S+)", block.group(1)):
+        env[k] = v.strip("'")
+    return env
+
+
+def _settings(svc: dict, monkeypatch):
+    """The settings an instance's container starts with: image ENV, compose environment,
+    then its flags."""
+    cmd = svc["command"]
+    assert cmd[:3] == ["python", "-m", "service"]
+    for k in [k for k in os.environ if k.startswith("WNCS_")]:
+        monkeypatch.delenv(k)
+    for k, v in {**_image_env(), **svc.get("environment", {})}.items():
+        monkeypatch.setenv(k, str(v))
+    return settings_from(cmd[3:])
+
+
+def _flag(cmd, name):
+    return cmd[cmd.index(name) + 1]
+
+
+def test_the_topology_and_its_commands(monkeypatch):
+    services = _services()
+    assert set(services) == {"router", "instance-a", "instance-b", "sim", "prometheus"}
+    router = services["router"]["command"]
+    assert router[:4] == ["python", "-m", "service", "router"]
+    rs = _settings({"command": ["python", "-m", "service", *router[4:]]}, monkeypatch)
+    zport = urlparse(rs.zenoh.listen[0].replace("tcp/", "tcp://")).port
+    host_ports = set()
+    for name, inst in INSTANCES.items():
+        svc = services[name]
+        s = _settings(svc, monkeypatch)
+        other = next(i for i in INSTANCES.values() if i != inst)
+        assert s.cluster.instance == inst and tuple(s.cluster.instances) == ("a", "b")
+        assert list(s.cluster.standby_for) == [other]  # a and b stand by for each other
+        assert s.zenoh.enabled and s.zenoh.mode == "client" and s.zenoh.listen == []
+        assert s.zenoh.connect == [f"tcp/router:{zport}"]
+        assert s.cluster.url == f"http://{name}:{s.port}"  # reachable on the network
+        assert svc["depends_on"]["router"]["condition"] == "service_healthy"
+        (mapping,) = svc["ports"]
+        host, hport, cport = mapping.split(":")
+        assert host == "127.0.0.1" and int(cport) == s.port
+        host_ports.add(int(hport))
+    assert len(host_ports) == 2
+    # the simulator: 40 plants by key through the router, created through an instance
+    sim = services["sim"]
+    cmd = sim["command"]
+    assert cmd[:4] == ["python", "-m", "sim", "run"]
+    assert _flag(cmd, "--transport") == "zenoh" and _flag(cmd, "--plants") == "40"
+    assert _flag(cmd, "--connect") == f"tcp/router:{zport}"
+    assert _flag(cmd, "--url") in {f"http://{n}:8000" for n in INSTANCES}
+    assert sim["build"]["target"] == "sim"
+    help_text = subprocess.run([sys.executable, "-m", "sim", "run", "--help"], cwd=ROOT,
+                               capture_output=True, text=True, timeout=120).stdout
+    for flag in (a for a in cmd[4:] if a.startswith("--")):
+        assert re.search(rf"\[{re.escape(flag)}[\] ]", help_text), flag
+    assert {"instance-a", "instance-b"} <= set(sim["depends_on"])
+    # Prometheus scrapes both instances' /metrics
+    prom = yaml.safe_load(PROMETHEUS.read_text())
+    (job,) = prom["scrape_configs"]
+    assert job.get("metrics_path", "/metrics") == "/metrics"
+    targets = {t for c in job["static_configs"] for t in c["targets"]}
+    assert targets == {f"{n}:8000" for n in INSTANCES}
+    assert any("prometheus.yml" in v for v in services["prometheus"]["volumes"])
+
+
+def test_the_dockerfile_sim_stage_leaves_the_default_image_the_runtime_one():
+    stages = re.findall(r"^FROM (\S+)(?: AS (\S+))?\s*$", (ROOT / "Dockerfile").read_text(),
+                        re.M)
+    names = [n for _, n in stages]
+    assert "runtime" in names and ("runtime", "sim") in stages
+    assert stages[-1] == ("runtime", "")  # docker build . (and docker-smoke): the runtime
+    tail = (ROOT / "Dockerfile").read_text().rsplit("\nFROM runtime\n", 1)[1]
+    assert not re.search(r"^[A-Z]", tail, re.M)  # nothing added to it
+    sim_stage = (ROOT / "Dockerfile").read_text().split("FROM runtime AS sim", 1)[1]
+    assert re.search(r"^COPY sim sim$", sim_stage, re.M)
+
+
+def _local(arg: str, hosts: dict[str, str]) -> str:
+    for old, new in hosts.items():
+        arg = arg.replace(old, new)
+    return arg
+
+
+@pytest.mark.slow
+def test_the_compose_topology_as_processes(tmp_path):
+    """The compose services' commands as processes: router, a and b standing by for each
+    other, ``sim run`` of 4 plants over zenoh by key; both instances serve plants, each the
+    one the rule gives it, and the trajectory is the in-process one of the same seed."""
+    services = _services()
+    zport = free_port()
+    ports = {n: free_port() for n in INSTANCES}
+    hosts = {"tcp/router:7447": f"tcp/127.0.0.1:{zport}",
+             "tcp/0.0.0.0:7447": f"tcp/127.0.0.1:{zport}", "0.0.0.0": "127.0.0.1",
+             **{f"http://{n}:8000": f"http://127.0.0.1:{ports[n]}" for n in INSTANCES}}
+    base = {**{k: v for k, v in os.environ.items() if not k.startswith("WNCS_")},
+            **_image_env(), "WNCS_ROOT": str(ROOT), "WNCS_LOG_LEVEL": "warning"}
+    log = open(tmp_path / "log", "wb")
+    procs = []
+
+    def start(name, extra=(), env=()):
+        svc = services[name]
+        cmd = [_local(a, hosts) for a in svc["command"]]
+        assert cmd[:2] == ["python", "-m"]
+        procs.append(subprocess.Popen(
+            [sys.executable, *cmd[1:], *extra], stdout=log, stderr=subprocess.STDOUT,
+            cwd=ROOT, env={**base, **{k: str(v) for k, v in svc.get("environment", {})
+                                      .items()}, **dict(env)}))
+
+    common = ["--plants", "4", "--slots", "40", "--no-pacing", "--policy", POLICY,
+              "--seed", "3"]
+    try:
+        start("router")
+        for name in INSTANCES:
+            # the port is the host's; the policy of the default plant one without a model
+            start(name, ["--port", str(ports[name]), "--policy", POLICY],
+                  {"WNCS_STATE__DIR": str(tmp_path / name)})
+        _wait(lambda: all(_ready(p) for p in ports.values()), 90, "instances ready")
+        sim = [_local(a, hosts) for a in services["sim"]["command"]]
+        out = subprocess.run([sys.executable, *sim[1:], *common], capture_output=True,
+                             text=True, cwd=ROOT, timeout=300,
+                             env={**base, "WNCS_LOG_LEVEL": "warning"})
+        assert out.returncode == 0, out.stderr[-3000:]
+        listed = json.loads(_get(ports["instance-b"], "/v1/plants")[2])["plants"]
+    finally:
+        _stop(procs)
+        log.close()
+    want = {f"plant{i}": owner_by_rule(f"plant{i}", ("a", "b")) for i in range(4)}
+    assert {e["plant"]: e["owner"] for e in listed if e["plant"] != "default"} == want
+    assert set(want.values()) == {"a", "b"}  # both instances serve plants
+    ref = subprocess.run([sys.executable, "-m", "sim", "run", "--transport", "inproc",
+                          *common, "--json"], capture_output=True, text=True, cwd=ROOT,
+                         timeout=300)
+    assert ref.returncode == 0, ref.stderr[-3000:]
+    got, exp = json.loads(out.stdout), json.loads(ref.stdout)
+    assert got["J_true"] == exp["J_true"] and got["J_est"] == exp["J_est"]
