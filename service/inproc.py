@@ -2,18 +2,24 @@
 
 Same plants, policies, fallback and slot semantics as the HTTP and zenoh fronts
 (it is the same :class:`~service.controller.Plants`); requests and replies are
-plain dicts with the HTTP field names.
+plain dicts with the HTTP field names. A step's body is read as the fronts read it
+(:func:`~service.schemas.step_of`: msgspec, and pydantic for the 422 of a body msgspec
+refuses); its reply, the controller's JSON, is decoded by msgspec.
 """
 
 from __future__ import annotations
 
 import json
 
+import msgspec
+
 from .config import Settings
 from .controller import Plants
 from .metrics import Metrics
 from .runtime import ModelStore
-from .schemas import PlantConfig, StepRequest
+from .schemas import PlantConfig, step_of
+
+_REPLY = msgspec.json.Decoder()
 
 
 class InprocService:
@@ -42,8 +48,11 @@ class InprocService:
 
     def step(self, plant_id: str, body: dict) -> dict:
         """POST /v1/plants/{plant_id}/step; raises like the HTTP route would answer 4xx."""
-        reply, _ = self.plants.get(plant_id).step(StepRequest.model_validate(body))
-        return json.loads(reply)
+        reply, _ = self.plants.get(plant_id).step(step_of(body))
+        try:
+            return _REPLY.decode(reply)
+        except msgspec.DecodeError:  # NaN or Infinity, as json.dumps writes them
+            return json.loads(reply)
 
     def state(self, plant_id: str) -> dict:
         return self.plants.get(plant_id).state()

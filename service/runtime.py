@@ -418,65 +418,71 @@ class OnnxActor:
         self.input_names = list(ins)
 
     def _bind(self):
-        """Preallocated float32 buffers bound once (IOBinding): the B = 1 slot path copies
-        into them instead of building feeds and output arrays every slot."""
-        sc = self.sc
-        self._in = {"x_hat": np.zeros((1, sc.K), np.float32),
-                    "P": np.zeros((1, sc.K, sc.K), np.float32),
-                    "u_prev": np.zeros((1, sc.N), np.float32),
-                    "csi": np.zeros((1, sc.D, sc.L), np.float32)}
-        if self.has_aoi:
-            self._in["aoi"] = np.zeros((1, sc.D), np.float32)
-        self._out = {"a_com": np.zeros((1, sc.D, sc.L), np.float32),
-                     "a_ctrl": np.zeros((1, sc.N), np.float32)}
-        io = self.session.io_binding()
-        for name, buf in self._in.items():
-            io.bind_cpu_input(name, buf)
-        for name, buf in self._out.items():
-            io.bind_output(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
-        self._io = io
+        """IOBinding buffers per batch size B (:class:`_Binding`), made on a size's first
+        call and reused after; B = 1 (one plant's slot) bound now."""
         self._lock = threading.Lock()  # one session may serve plants of several threads
+        self._binds: dict[int, _Binding] = {}
+        self._one = self._binding(1)
+
+    def _binding(self, B: int) -> _Binding:
+        """The buffers of batch size B (call under the lock); at most :data:`MAX_BINDINGS`
+        sizes kept besides B = 1, the least recently used given up first."""
+        b = self._binds.pop(B, None)
+        if b is None:
+            if len(self._binds) > MAX_BINDINGS:
+                del self._binds[next(k for k in self._binds if k != 1)]
+            b = _Binding(self.session, self.sc, B, self.has_aoi)
+        self._binds[B] = b
+        return b
 
     def run(self, obs: Observation):
-        """a_com (B, M+N, L) and a_ctrl (B, N) in float64; raises on a failing graph."""
-        if obs.x_hat.shape[0] == 1:
-            with self._lock:
-                b = self._in
-                b["x_hat"][...] = obs.x_hat
-                b["P"][...] = obs.P
-                b["u_prev"][...] = obs.u_prev
-                b["csi"][...] = obs.csi
-                if self.has_aoi:
-                    b["aoi"][...] = obs.aoi
-                self.session.run_with_iobinding(self._io)
-                # the bound buffers fix the shapes; float64 copies leave the lock: the
-                # buffers are the next slot's
-                return _finite(self._out["a_com"], self._out["a_ctrl"])
-        feeds = {
-            "x_hat": obs.x_hat.astype(np.float32),
-            "P": obs.P.astype(np.float32),
-            "u_prev": obs.u_prev.astype(np.float32),
-            "csi": obs.csi.astype(np.float32),
-        }
-        if self.has_aoi:
-            feeds["aoi"] = obs.aoi.astype(np.float32)
-        a_com, a_ctrl = self.session.run(list(OUTPUTS), feeds)
-        return self._checked(a_com, a_ctrl, obs.x_hat.shape[0])
-
-    def _checked(self, a_com, a_ctrl, B):
-        sc = self.sc
-        if a_com.shape != (B, sc.D, sc.L) or a_ctrl.shape != (B, sc.N):
-            raise ModelUnavailableError("failing", f"model outputs have shapes {a_com.shape}, "
-                                   f"{a_ctrl.shape}")
-        return _finite(a_com, a_ctrl)
+        """a_com (B, M+N, L) and a_ctrl (B, N) in float64, fresh arrays of each call;
+        raises on a failing graph (onnxruntime refuses outputs of other shapes than the
+        bound ones) or outputs that are not finite."""
+        B = obs.x_hat.shape[0]
+        with self._lock:
+            b = self._one if B == 1 else self._binding(B)
+            # float64 → float32 as astype rounds, into the bound buffers
+            b.x_hat[...] = obs.x_hat
+            b.P[...] = obs.P
+            b.u_prev[...] = obs.u_prev
+            b.csi[...] = obs.csi
+            if b.aoi is not None:
+                b.aoi[...] = obs.aoi
+            self.session.run_with_iobinding(b.io)
+            # one float64 copy of both outputs leaves the lock: the buffers are the next call's
+            out = b.out.astype(np.float64)
+        if not math.isfinite(float(out.sum())):  # finite exactly when every entry is
+            raise ModelUnavailableError("failing", "model output is not finite")
+        return out[: b.n_com].reshape(b.com_shape), out[b.n_com :].reshape(b.ctrl_shape)
 
 
-def _finite(a_com, a_ctrl):
-    """float64 copies of the outputs; raises when an entry is not finite (a sum in float64
-    is finite exactly when every float32 entry is)."""
-    if not math.isfinite(float(a_com.sum(dtype=np.float64)) + float(a_ctrl.sum(dtype=np.float64))):
-        raise ModelUnavailableError("failing", "model output is not finite")
-    return a_com.astype(np.float64), a_ctrl.astype(np.float64)
+MAX_BINDINGS = 16
+"""Batch sizes beyond B = 1 whose bound buffers an actor keeps."""
+
+
+class _Binding:
+    """One batch size's IOBinding: float32 input buffers, and both outputs in one float32
+    buffer (a_com's B·(M+N)·L entries, then a_ctrl's B·N), bound once."""
+
+    def __init__(self, session, sc: Scenario, B: int, has_aoi: bool):
+        self.x_hat = np.zeros((B, sc.K), np.float32)
+        self.P = np.zeros((B, sc.K, sc.K), np.float32)
+        self.u_prev = np.zeros((B, sc.N), np.float32)
+        self.csi = np.zeros((B, sc.D, sc.L), np.float32)
+        self.aoi = np.zeros((B, sc.D), np.float32) if has_aoi else None
+        self.com_shape, self.ctrl_shape = (B, sc.D, sc.L), (B, sc.N)
+        self.n_com = B * sc.D * sc.L
+        self.out = np.zeros(self.n_com + B * sc.N, np.float32)
+        io = session.io_binding()
+        for name in REQUIRED_INPUTS + (OPTIONAL_INPUTS if has_aoi else ()):
+            io.bind_cpu_input(name, getattr(self, name))
+        a_com = self.out[: self.n_com]
+        a_ctrl = self.out[self.n_com :]
+        io.bind_output("a_com", "cpu", 0, np.float32, list(self.com_shape), a_com.ctypes.data)
+        io.bind_output("a_ctrl", "cpu", 0, np.float32, list(self.ctrl_shape),
+                       a_ctrl.ctypes.data)
+        self.io = io
 
 
 def _probe(sc: Scenario) -> Observation:
