@@ -179,3 +179,22 @@ def test_the_compose_topology_as_processes(tmp_path):
     assert ref.returncode == 0, ref.stderr[-3000:]
     got, exp = json.loads(out.stdout), json.loads(ref.stdout)
     assert got["J_true"] == exp["J_true"] and got["J_est"] == exp["J_est"]
+
+
+def test_every_copy_source_is_in_the_build_context():
+    """Each ``COPY`` (not ``--from``) of every Dockerfile stage names a path that
+    .dockerignore leaves in the context: the classic builder builds every stage, so one
+    excluded source fails ``docker build .`` for the runtime image too."""
+    ignored = {line.strip().rstrip("/") for line in
+               (ROOT / ".dockerignore").read_text().splitlines()
+               if line.strip() and not line.startswith("#") and not line.startswith("!")}
+    sources = []
+    for line in (ROOT / "Dockerfile").read_text().splitlines():
+        words = line.split()
+        if not words or words[0] != "COPY" or any(w.startswith("--from") for w in words):
+            continue
+        args = [w for w in words[1:] if not w.startswith("--")]
+        sources += [re.sub(r"\[.*?\]", "", s).split("/")[0] for s in args[:-1]]
+    assert "sim" in sources and "wncs" in sources, sources
+    excluded = sorted(s for s in sources if s in ignored)
+    assert excluded == [], f"COPY sources excluded by .dockerignore: {excluded}"
