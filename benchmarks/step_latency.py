@@ -50,9 +50,8 @@ import numpy as np
 from benchmarks.actor_cost import session as ort_session
 from benchmarks.actor_cost import unit_mlp
 from benchmarks.floor_app import FloorProcess
+from benchmarks.zenoh_frames import Loop
 from service.inproc import InprocService
-from sim.env import EVAL, PlantRadio
-from sim.harness import parse_reply, play_slot
 from sim.paths import scenario_path
 from sim.service_proc import ServiceProcess, free_port
 from sim.transports import ZenohAuth, ZenohTransport, add_zenoh_options
@@ -116,30 +115,7 @@ class Unit:
 
 
 # --------------------------------------------------------------------------- plants
-class Radios:
-    """``n`` simulated plants with their channels, stepped by whatever answers their bodies."""
-
-    def __init__(self, sc, n: int, seed: int = 0):
-        self.sc = sc
-        self.radio = PlantRadio(sc, n)
-        self.radio.reset(seed, np.arange(n), EVAL)
-        self.meas = [[] for _ in range(n)]
-        self.acks = [[] for _ in range(n)]
-        self.s = 0
-
-    def bodies(self) -> list[dict]:
-        return [{"slot": self.s, "csi": G.tolist(), "measurements": m, "acks": a}
-                for G, m, a in zip(self.radio.csi, self.meas, self.acks, strict=True)]
-
-    def close(self, replies: list[dict]) -> None:
-        sc = self.sc
-        D = np.zeros((len(replies), sc.D, sc.L), dtype=bool)
-        u = np.zeros((len(replies), sc.N))
-        for i, rep in enumerate(replies):
-            D[i], u[i], _ = parse_reply(rep, self.s, sc)
-        u_rx, self.meas, self.acks = play_slot(self.radio, D, u)
-        self.radio.advance(u_rx)
-        self.s += 1
+Radios = Loop  # n simulated plants with their channels (benchmarks/zenoh_frames.py)
 
 
 # --------------------------------------------------------------------------- (a) in-process
