@@ -106,7 +106,7 @@ def worker_argv(argv: list[str]) -> list[str]:
 # Run by each worker before it becomes the service: SIGTERM when the supervisor dies (a
 # kill -9 too), and no service at all when it died before that was asked for. An exec
 # prelude, not a preexec_fn: the supervisor has zenoh's threads running when it forks.
-_DIE_WITH_PARENT = (
+DIE_WITH_PARENT = (
     "import ctypes, os, signal, sys\n"
     "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG\n"
     "os.getppid() == int(sys.argv[1]) or sys.exit(1)\n"
@@ -116,7 +116,7 @@ _DIE_WITH_PARENT = (
 def _with_parent(args: list[str]) -> list[str]:
     if not sys.platform.startswith("linux"):
         return [sys.executable, *args]
-    return [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), *args]
+    return [sys.executable, "-c", DIE_WITH_PARENT, str(os.getpid()), *args]
 
 
 def run_workers(settings: Settings, argv: list[str], n: int) -> int:

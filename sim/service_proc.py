@@ -23,13 +23,7 @@ import tempfile
 import threading
 import time
 
-# Run by the child before it becomes the command: SIGTERM when the parent dies, and no
-# command at all when the parent died before that was asked for (its pid in argv[1]).
-_DIE_WITH_PARENT = (
-    "import ctypes, os, signal, sys\n"
-    "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG\n"
-    "os.getppid() == int(sys.argv[1]) or sys.exit(1)\n"
-    "os.execv(sys.executable, [sys.executable, *sys.argv[2:]])\n")
+from service.supervisor import DIE_WITH_PARENT  # SIGTERM when the parent dies (Linux)
 
 
 def with_parent(argv: list[str]) -> list[str]:
@@ -40,7 +34,7 @@ def with_parent(argv: list[str]) -> list[str]:
     if (not sys.platform.startswith("linux") or argv[0] != sys.executable
             or threading.current_thread() is not threading.main_thread()):
         return argv
-    return [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), *argv[1:]]
+    return [sys.executable, "-c", DIE_WITH_PARENT, str(os.getpid()), *argv[1:]]
 
 
 @contextlib.contextmanager
