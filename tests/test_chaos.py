@@ -173,7 +173,8 @@ def _wait(cond, timeout_s, what):
 
 
 @pytest.mark.parametrize("how", [
-    "SIGTERM to the soak", "SIGTERM to every soak process (pkill -f)",
+    "SIGTERM to the soak",
+    pytest.param("SIGTERM to every soak process (pkill -f)", marks=pytest.mark.slow),
     pytest.param("SIGINT to its group", marks=pytest.mark.slow),
     pytest.param("SIGKILL to the soak", marks=pytest.mark.slow)])
 def test_killed_soak_leaves_no_service_or_worker_behind(tmp_path, how):
@@ -216,6 +217,7 @@ def test_killed_soak_leaves_no_service_or_worker_behind(tmp_path, how):
             p.wait()
 
 
+@pytest.mark.slow
 def test_soak_over_zenoh_secured_by_credentials_and_mutual_tls(tmp_path):
     """``sim soak --transport zenoh`` with the security options of ``sim run``/``load``: the
     service it starts takes them (the credentials its one user, the certificate its own,

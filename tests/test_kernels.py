@@ -416,18 +416,24 @@ def _start(env: dict, shim: str = "", argv=()) -> dict:
     return out["status"]
 
 
-def test_a_read_only_stale_or_missing_cache_never_fails_the_start(tmp_path):
+def test_a_cache_written_once_is_read_where_read_only(tmp_path):
     """A cache written by one start is read by the next even where the directory is
-    read-only; a read-only directory without a fresh cache, and one that cannot exist,
-    compile in memory; WNCS_KERNELS=numpy and a numba that cannot be imported run the
-    numpy references. Every start steps."""
+    read-only (the image's case), and the start steps."""
     cache = tmp_path / "cache"
     st = _start({"WNCS_KERNEL_CACHE": str(cache)})
     assert st["kernels"] == "numba"
     assert any(cache.rglob("*.nbi"))
-    # read-only, fresh: loaded from it
     st = _start({"WNCS_KERNEL_CACHE": str(cache)}, _RO_SHIM, [str(cache)])
     assert st == {"kernels": "numba", "source": "cache", "reason": None}
+
+
+@pytest.mark.slow
+def test_a_stale_or_missing_cache_or_numba_never_fails_the_start(tmp_path):
+    """A read-only directory without a fresh cache, and one that cannot exist, compile in
+    memory and write nothing; WNCS_KERNELS=numpy and a numba that cannot be imported run
+    the numpy references. Every start steps."""
+    cache = tmp_path / "cache"
+    assert _start({"WNCS_KERNEL_CACHE": str(cache)})["kernels"] == "numba"
     # read-only, stale (another numba wrote the index): compiled in memory, nothing written
     for idx in cache.rglob("*.nbi"):
         idx.write_bytes(pickle.dumps("0.0.0"))
