@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import contextlib
+import http.client
 import json
+import os
+import signal
+import subprocess
 import time
 from pathlib import Path
 
@@ -157,3 +161,46 @@ def zenoh_front(policy="aoi_greedy+lqr", zenoh=None, **overrides):
             yield client, session
         finally:
             session.close()
+
+
+def wait_until(cond, timeout=15.0, what="condition"):
+    """``cond()``'s first truthy value, polled every 50 ms; AssertionError after ``timeout``
+    seconds (a bound for liveness, not a speed)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        out = cond()
+        if out:
+            return out
+        time.sleep(0.05)
+    raise AssertionError(f"{what}: not within {timeout:.0f} s")
+
+
+def http_ready(port) -> bool:
+    """Whether the service on ``port`` of loopback answers /readyz with ready."""
+    c = http.client.HTTPConnection("127.0.0.1", port, timeout=2.0)
+    try:
+        c.request("GET", "/readyz")
+        r = c.getresponse()
+        return r.status == 200 and bool(json.loads(r.read()).get("ready"))
+    except (OSError, ValueError, http.client.HTTPException):
+        return False
+    finally:
+        c.close()
+
+
+def stop_processes(procs, timeout=30.0) -> None:
+    """SIGTERM every process still running (SIGCONT first: one may have been stopped),
+    then wait for each, SIGKILL after ``timeout`` seconds."""
+    for p in procs:
+        if p.poll() is None:
+            try:
+                os.kill(p.pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()

@@ -23,7 +23,9 @@ import numpy as np
 import pytest
 import zenoh
 from fastapi.testclient import TestClient
-from service_helpers import ROOT, csi_rows, free_port, make_app
+from service_helpers import ROOT, csi_rows, free_port, make_app, wait_until
+from service_helpers import http_ready as _ready
+from service_helpers import stop_processes as _stop
 
 from service.cluster import OWNER_KEY, STATE_KEY
 from service.config import Settings
@@ -39,13 +41,10 @@ WAIT_S = 0.5  # a slot without its reply within this is lost (the driver's slot 
 
 
 def _wait(cond, timeout=20.0, what="condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        out = cond()
-        if out:
-            return out
-        time.sleep(0.05)
-    raise AssertionError(f"{what}: not within {timeout:.0f} s")
+    return wait_until(cond, timeout, what)
+
+
+
 
 
 def _router(port):
@@ -449,30 +448,6 @@ def _http(port, method, path, body=None):
         return r.status, dict(r.getheaders()), r.read()
     finally:
         c.close()
-
-
-def _ready(port):
-    try:
-        status, _, body = _http(port, "GET", "/readyz")
-        return status == 200 and json.loads(body).get("ready")
-    except (OSError, ValueError):
-        return False
-
-
-def _stop(procs):
-    for p in procs:
-        if p.poll() is None:
-            try:
-                os.kill(p.pid, signal.SIGCONT)
-            except ProcessLookupError:
-                pass
-            p.send_signal(signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(30)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
 
 
 @pytest.fixture

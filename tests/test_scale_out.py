@@ -18,7 +18,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from urllib.parse import urlparse
 
 import numpy as np
@@ -29,6 +28,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 from service_helpers import ROOT, csi_rows, free_port, make_app
+from service_helpers import http_ready as _ready
+from service_helpers import stop_processes as _stop
+from service_helpers import wait_until as _wait
 
 from service.cluster import Cluster, ClusterError, owner_by_rule, plant_of
 from service.config import Settings
@@ -144,14 +146,7 @@ def _instance(name, router_port, **extra):
                            "connect": [f"tcp/127.0.0.1:{router_port}"]}, **extra)
 
 
-def _wait(cond, timeout=15.0, what="condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        out = cond()
-        if out:
-            return out
-        time.sleep(0.05)
-    raise AssertionError(f"{what}: not within {timeout:.0f} s")
+
 
 
 @pytest.fixture
@@ -312,30 +307,10 @@ def _get(port, path, timeout=2.0):
         c.close()
 
 
-def _ready(port):
-    try:
-        status, _, body = _get(port, "/readyz")
-        return status == 200 and json.loads(body).get("ready")
-    except (OSError, ValueError, http.client.HTTPException):
-        return False
-
-
 def _service(args, log):
     return subprocess.Popen([sys.executable, "-m", "service", *args], stdout=log,
                             stderr=subprocess.STDOUT, cwd=ROOT,
                             env={**os.environ, "WNCS_LOG_LEVEL": "warning"})
-
-
-def _stop(procs, timeout=30.0):
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
 
 
 @pytest.mark.slow
