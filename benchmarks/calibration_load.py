@@ -20,22 +20,20 @@ import argparse
 import json
 import os
 import platform
-import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from service.controller import Plants
+from service.metrics import Metrics
+from service.runtime import Calibrator, ModelStore
+from service.schemas import PlantConfig, StepRequest
+from wncs.calibration import loss_rates
+from wncs.scenario import load
 
-from service.controller import Plants  # noqa: E402
-from service.metrics import Metrics  # noqa: E402
-from service.runtime import Calibrator, ModelStore  # noqa: E402
-from service.schemas import PlantConfig, StepRequest  # noqa: E402
-from wncs.calibration import loss_rates  # noqa: E402
-from wncs.scenario import load  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def pct(v, q):

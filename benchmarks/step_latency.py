@@ -10,8 +10,10 @@ other measurements; every figure is shown beside it as × unit.
 (a) In process: ``InprocService.step`` (the request dict in, the reply dict out) of one
     plant driven by the simulator's radio (``sim.env.PlantRadio``: the plant, its channels
     and packets; not timed), with the shipped actors: gca at L5-N5-M5 and L20-N20-M20,
-    sa_aoi+sa_lqr and round_robin+lqr at L5-N5-M5; p50, p99 and the first step. Then the
-    same gca step and the unit paced at the 10 ms slot (a step, idle, a unit call half a
+    sa_aoi+sa_lqr and round_robin+lqr at L5-N5-M5; p50, p99 and the first step. Then 16 gca
+    plants stepped together in groups of B = 1, 4 and 16 (``step_batch``, as the fronts
+    step the requests of one event-loop iteration): the CPU per plant-step of each B. Then
+    the same gca step and the unit paced at the 10 ms slot (a step, idle, a unit call half a
     slot later, idle): what the idle time between slots does to each.
 (b) Service CPU per plant-slot at L5-N5-M5, gca: a service process (``python -m service
     --zenoh``; ``sim.service_proc``) stepped in lock-step rounds of 16 plants a form (every
@@ -175,6 +177,51 @@ def in_process(unit: Unit, name: str, policy: str, n: int, unit_runs: int,
             "unit_after_step": {**stats(unit_us[warm:]),
                                 **quiet(unit_us[warm:], unit_taken[warm:])},
             "stages_us": stage_p50(stages), "svc": svc, "radios": radios}
+
+
+BATCHES = (1, 4, 16)
+
+
+def in_process_batch(unit: Unit, name: str = "L5-N5-M5", plants: int = 16,
+                     rounds: int = 150) -> dict:
+    """``plants`` gca plants stepped together in groups of B (service.controller.step_batch,
+    what the fronts do with the requests of one event-loop iteration), the sizes taking
+    turns round by round on the same plants: this thread's CPU per plant-step for each B
+    (bodies parsed, replies written and decoded outside the timed part)."""
+    from service.controller import step_batch
+    from service.schemas import step_of
+
+    svc = InprocService()
+    ids = [f"b{i}" for i in range(plants)]
+    for pid in ids:
+        svc.create(pid, {"scenario": name, "policy": "gca", "seed": 0})
+    ctls = [svc.plants.get(pid) for pid in ids]
+    radios = Radios(load(scenario_path(name)), plants, seed=3)
+    dec = json.JSONDecoder()
+    cpu: dict[int, list[float]] = {B: [] for B in BATCHES}
+    before = unit.block(f"before batches {name}", 300)
+    gc.collect()
+    gc.freeze()
+    for r in range(rounds + 10):
+        B = BATCHES[r % len(BATCHES)]
+        reqs = [step_of(b) for b in radios.bodies()]
+        replies, ns_ = [], 0
+        for k in range(0, plants, B):
+            items = [(c, q, None, None) for c, q in zip(ctls[k:k + B], reqs[k:k + B],
+                                                         strict=True)]
+            t0 = time.thread_time_ns()
+            out = step_batch(items)
+            ns_ += time.thread_time_ns() - t0
+            replies += [dec.decode(o[0].decode()) for o in out]
+        radios.close(replies)
+        if r >= 10:
+            cpu[B].append(ns_ / plants / 1e3)
+    gc.unfreeze()
+    after = unit.block(f"after batches {name}", 300)
+    per = {B: float(np.median(v)) for B, v in cpu.items()}
+    return {"scenario": name, "plants": plants, "rounds": rounds, "cpu_us": per,
+            "unit": {"p50": float(np.median(np.concatenate([t for _, t in unit.blocks[-2:]]))),
+                     "before": before, "after": after}}
 
 
 def stage_p50(timings: list[dict]) -> dict:
@@ -545,12 +592,13 @@ def report(res: dict) -> str:
         "",
         "## Goals",
         "",
-        "| goal | measured | × unit | verdict |",
-        "|---|---:|---:|---|",
+        "| goal | measured | × unit | verdict | what bounds it (missed) |",
+        "|---|---:|---:|---|---|",
     ]
     for g in res["goals"]:
         xu = "" if g.get("units") is None else f"{g['units']:.1f}"
-        lines.append(f"| {g['goal']} | {g['measured']} | {xu} | {g['verdict']} |")
+        bound = g.get("bound", "") if g["verdict"].startswith("missed") else ""
+        lines.append(f"| {g['goal']} | {g['measured']} | {xu} | {g['verdict']} | {bound} |")
     lines += ["", "Capacity at 10 ms (plants over HTTP and zenoh) is measured by "
               "`python -m sim load` (docs/results/load-*.md), not here.", "",
               "## (a) In-process step, `InprocService.step` (µs)", "",
@@ -576,6 +624,16 @@ def report(res: dict) -> str:
                      f"{r['first_us']:.0f} | {r['first_us'] / r['p50']:.1f} | "
                      f"{_stages(r['stages_us'])} | {r['n']} |")
     lines += ["", "Stages: the reply's own `timing_us` (µs, as the controller timed them)."]
+    bt = res["inproc_batch"]
+    one = bt["cpu_us"][1]
+    lines += ["", f"Stepped together ({bt['plants']} gca plants at {bt['scenario']}, "
+              "`service.controller.step_batch` on groups of B, the sizes taking turns on "
+              f"the same plants, {bt['rounds']} rounds; this thread's CPU per plant-step, "
+              "the bodies parsed and the replies decoded outside it; unit p50 beside it "
+              f"{bt['unit']['p50']:.1f} µs):", "",
+              "| B | CPU per plant-step (µs) | × unit | one by one / B |", "|---:|---:|---:|---:|",
+              *[f"| {B} | {v:.0f} | {v / bt['unit']['p50']:.1f} | {one / v:.2f} |"
+                for B, v in bt["cpu_us"].items()]]
     p = res["inproc_paced"]
     g0 = res["inproc"][0]
     lines += ["", "Paced at 10 ms (gca, L5-N5-M5: one step a slot, the unit half a slot "
@@ -678,6 +736,17 @@ def _stages(st: dict) -> str:
                       for k in ("estimator", "policy", "matching", "total"))
 
 
+def _inproc_bound(r: dict) -> str:
+    """Where one in-process config's p50 goes, by the stages its replies timed."""
+    st, ru = r["stages_us"], r["unit"]["p50"]
+    e, p, m, t = (st.get(k, float("nan")) for k in ("estimator", "policy", "matching", "total"))
+    who = "the actor" if r["what"] == "gca" else "the controller"
+    return (f"policy stage ({who}) {p:.0f} µs = {p / ru:.1f}× unit alone; estimator {e:.0f}, "
+            f"matching {m:.0f}; the checks and the step's bookkeeping {t - e - p - m:.0f}; "
+            f"after the step's timer (the reply written, the slot committed) and the dicts in "
+            f"and out {r['p50'] - t:.0f} µs")
+
+
 def goals(res: dict) -> list[dict]:
     u = res["unit"]["p50"]
     out = []
@@ -688,39 +757,59 @@ def goals(res: dict) -> list[dict]:
                         "measured": f"{r['p50']:.0f} µs (unit beside it "
                         f"{r['unit']['p50']:.1f}; unpreempted steps {r['quiet_p50']:.0f} µs, "
                         f"{r['quiet_p50'] / r['unit']['p50']:.1f}×)", "units": x,
-                        "verdict": verdict(x, goal)})
+                        "verdict": verdict(x, goal), "bound": _inproc_bound(r)})
     for r in res["inproc"][:3]:
         x = r["p99"] / r["p50"]
         out.append({"goal": f"in-process p99 ≤ 2× p50, {r['what']} at {r['scenario']}",
                     "measured": f"p99 {r['p99']:.0f} µs, {x:.2f}× p50 (unpreempted steps: "
                     f"{r['quiet_p99'] / r['quiet_p50']:.2f}×)", "units": None,
-                    "verdict": verdict(x, 2.0)})
+                    "verdict": verdict(x, 2.0),
+                    "bound": f"the scheduler took the CPU away during {r['preempted']:.1%} of "
+                    f"the steps (load average {res['load']} before the run); the steps it did "
+                    f"not: p99 {r['quiet_p99'] / r['quiet_p50']:.2f}× p50"})
     for r in res["inproc"][:3]:
         out.append({"goal": f"first step as fast as the thousandth, {r['what']} at "
                     f"{r['scenario']} (read: ≤ the p99 of the unpreempted steps)",
                     "measured": f"{r['first_us']:.0f} µs, {r['first_us'] / r['p50']:.1f}× p50, "
                     f"against {r['quiet_p99']:.0f}", "units": None,
-                    "verdict": "met" if r["first_us"] <= r["quiet_p99"] else "missed"})
+                    "verdict": "met" if r["first_us"] <= r["quiet_p99"] else "missed",
+                    "bound": f"{r['first_us'] - r['p50']:.0f} µs over p50, in the plant's first "
+                    "step after its creation (the warm-up before it stepped the default "
+                    "scenario's gca and its fallback: the interpreter's code, the kernels' and "
+                    "the actor's first calls)"})
+    g0 = res["inproc"][0]
+    bt = res.get("inproc_batch")
+    front = (f"the controller's own CPU per plant-step {bt['cpu_us'][4]:.0f} µs at B = 4 and "
+             f"{bt['cpu_us'][16]:.0f} at B = 16 ((a), stepped together), the rest the front, "
+             "the server stack and the event loop" if bt else "")
     for label in ("zenoh aggregated JSON", "zenoh aggregated binary"):
         x = res["cpu"][label]["cpu_us"]["p50"]
         out.append({"goal": f"service CPU per plant-slot, {label} (lock-step, "
                     f"{res['args']['plants']} plants): ≤ {GOAL_ZENOH_US:g} µs",
                     "measured": f"{x:.0f} µs", "units": x / u,
-                    "verdict": verdict(x, GOAL_ZENOH_US)})
+                    "verdict": verdict(x, GOAL_ZENOH_US),
+                    "bound": f"mean batch {res['cpu'][label]['mean_batch']:.1f}; {front}"})
     x = res["http_free"]["server_us_per_step"]
     out.append({"goal": f"service CPU per plant-slot, HTTP, {res['http_free']['conns']} "
                 f"free-running connections: ≤ {GOAL_HTTP_US:g} µs",
-                "measured": f"{x:.0f} µs", "units": x / u, "verdict": verdict(x, GOAL_HTTP_US)})
+                "measured": f"{x:.0f} µs", "units": x / u, "verdict": verdict(x, GOAL_HTTP_US),
+                "bound": f"mean batch {res['http_free']['mean_batch']:.1f}; {front}"})
     x = res["cpu"]["HTTP"]["cpu_us"]["p50"]
     out.append({"goal": f"the same, HTTP lock-step ({res['args']['plants']} connections): "
                 f"≤ {GOAL_HTTP_US:g} µs", "measured": f"{x:.0f} µs", "units": x / u,
-                "verdict": verdict(x, GOAL_HTTP_US)})
+                "verdict": verdict(x, GOAL_HTTP_US),
+                "bound": f"mean batch {res['cpu']['HTTP']['mean_batch']:.1f}; {front}"})
     q = res["paced"]
     x = q["step"]["p50"] / q["floor"]["p50"]
     out.append({"goal": f"paced /step round trip p50 ≤ {GOAL_PACED_P50:g}× the floor's",
                 "measured": f"{q['step']['p50']:.0f} µs against {q['floor']['p50']:.0f}: "
                 f"{x:.2f}×", "units": q["step"]["p50"] / u,
-                "verdict": verdict(x, GOAL_PACED_P50)})
+                "verdict": verdict(x, GOAL_PACED_P50),
+                "bound": f"in the service {q['in_service']['p50']:.0f} µs of it (stages "
+                f"{_stages(q['stages_us'])}), outside it and the floor "
+                f"{q['step']['p50'] - q['floor']['p50'] - q['in_service']['p50']:.0f} µs; "
+                "paced, the in-process step runs "
+                f"{res['inproc_paced']['step']['p50'] / g0['p50']:.1f}× its back-to-back time"})
     x = q["step"]["p99"] / q["floor"]["p99"]
     out.append({"goal": f"paced /step round trip p99 ≤ {GOAL_PACED_P99:g}× the floor's",
                 "measured": f"{q['step']['p99']:.0f} µs against {q['floor']['p99']:.0f}: "
@@ -776,6 +865,8 @@ def main(argv=None) -> int:
         r = in_process(unit, name, policy, n, unit_runs)
         res["inproc"].append(r)
         print({k: v for k, v in r.items() if k not in ("svc", "radios")}, flush=True)
+    res["inproc_batch"] = in_process_batch(unit, rounds=30 if q else 150)
+    print(res["inproc_batch"], flush=True)
     res["inproc_paced"] = in_process_paced(unit, res["inproc"][0], paced_slots // 4)
     print(res["inproc_paced"], flush=True)
     for r in res["inproc"]:

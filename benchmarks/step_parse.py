@@ -14,16 +14,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from service.schemas import StepRequest, parse_step
 
-from service.schemas import StepRequest, parse_step  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def body(L: int, N: int, M: int, seed: int = 0) -> bytes:

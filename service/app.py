@@ -54,6 +54,8 @@ def build_services(settings: Settings) -> Services:
         default_cfg = PlantConfig(scenario=settings.scenario, policy=settings.policy,
                                   seed=settings.seed)
         default = registry.put("default", default_cfg, model_path=settings.model.path)
+    # the slot path run once before the service is ready (its first slot as its thousandth)
+    registry.warm_up(settings.scenario, settings.policy, settings.model.path)
     svc = Services(settings=settings, metrics=metrics, models=models, plants=registry,
                    cluster=cluster)
     svc.batcher = step.StepBatcher(svc)

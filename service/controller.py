@@ -53,6 +53,7 @@ from .runtime import (
     GCAPolicy,
     ModelStatus,
     ModelStore,
+    PlantRows,
     build_policy,
     fallback_name,
     fallback_policy,
@@ -247,6 +248,7 @@ class PlantController:
         self.u_prev = np.zeros(sc.N)  # u_rx(slot − 1)
         self.aoi = np.zeros(sc.D, dtype=np.int64)
         self.D_prev: np.ndarray | None = None
+        self._sent: list | None = None  # D_prev.any(axis=1) as bools, for the checks
         self.u_prev_tx = np.zeros(sc.N)
         self.by_fallback = False
         self.decider = None  # the policy that decided the last slot (its scheduler observes)
@@ -327,7 +329,7 @@ class PlantController:
                 raise BadInputError(("csi", d), f"csi row {d} has {len(row)} gains, expected "
                                f"L = {sc.L} (one per channel)")
         G = np.array(csi, dtype=np.float64)
-        if not (G > 0).all():
+        if not G.min() > 0:  # NaN fails too
             d, l = (int(i) for i in np.argwhere(~(G > 0))[0])
             raise BadInputError(("csi", d, l), f"gain {G[d, l]!r} must be > 0 (linear power gain)")
         first = self.slot is None
@@ -340,14 +342,15 @@ class PlantController:
             if req.acks:
                 raise BadInputError(("acks", 0), f"unexpected ACK: {why}")
             return G, None, None, None
-        sent = self.D_prev.any(axis=1)
-        y = np.zeros(sc.M)
-        received = np.zeros(sc.M, dtype=bool)
+        sent = self._sent  # the devices scheduled in slot s−1 (bools)
+        M, N = sc.M, sc.N
+        y = [0.0] * M
+        received = [False] * M
         for i, meas in enumerate(req.measurements):
             m = meas.sensor
-            if not 0 <= m < sc.M:
+            if not 0 <= m < M:
                 raise BadInputError(("measurements", i, "sensor"),
-                               f"sensor {m} out of range 0..{sc.M - 1}")
+                               f"sensor {m} out of range 0..{M - 1}")
             if received[m]:
                 raise BadInputError(("measurements", i, "sensor"), f"duplicate sensor {m}")
             if not sent[m]:
@@ -355,16 +358,19 @@ class PlantController:
                                f"sensor {m} was not scheduled in slot {self.slot}")
             received[m] = True
             y[m] = meas.value
-        acked = np.zeros(sc.N, dtype=bool)
+        acked = [False] * N
         for i, n in enumerate(req.acks):
-            if not 0 <= n < sc.N:
-                raise BadInputError(("acks", i), f"actuator {n} out of range 0..{sc.N - 1}")
+            if not 0 <= n < N:
+                raise BadInputError(("acks", i), f"actuator {n} out of range 0..{N - 1}")
             if acked[n]:
                 raise BadInputError(("acks", i), f"duplicate actuator {n}")
-            if not sent[sc.M + n]:
+            if not sent[M + n]:
                 raise BadInputError(("acks", i),
                                f"actuator {n} was not scheduled in slot {self.slot}")
             acked[n] = True
+        y = np.array(y)
+        received = np.array(received)
+        acked = np.array(acked)
         return G, y, received, acked
 
     # ------------------------------------------------------------------ the step
@@ -520,6 +526,7 @@ class PlantController:
             self.diverged = op.diverged
             self.metrics.diverged.labels(self.id).set(1.0 if op.diverged else 0.0)
         self.D_prev, self.u_prev_tx, self.decider = dec.D, dec.u, dec.by
+        self._sent = dec.D.any(axis=1).tolist()
         self.by_fallback, self.last_policy = dec.fallback, dec.name
         self.slot = op.slot
         self.last_body, self.last_request, self.last_reply = op.raw, op.req, body
@@ -621,7 +628,8 @@ class PlantController:
             a_com, a_ctrl = actor.run(op.observation())
             t1 = time.perf_counter_ns()
             self._stage = "matching"
-            kap = kappa(actor.knowledge, self.sc, op.G, self.kernels)
+            # κ(G) here unless the policy's matching computes it in the same call
+            kap = None if policy.fused else kappa(actor.knowledge, self.sc, op.G, self.kernels)
             t2 = time.perf_counter_ns()
             D, u, m_ns = policy.match(a_com[0], a_ctrl[0], op.G, kap)
             if not math.isfinite(sum(u.tolist())):  # the actor checks its outputs; so do we
@@ -763,6 +771,7 @@ class PlantController:
         self.aoi = np.asarray(st["aoi"], dtype=np.int64).reshape(sc.D)
         ch = st["channels"]
         self.D_prev = None if ch is None else from_channels(np.asarray(ch), sc.L)
+        self._sent = None if ch is None else self.D_prev.any(axis=1).tolist()
         self.u_prev_tx = np.asarray(st["u_tx"], dtype=np.float64).reshape(sc.N)
         self.by_fallback = bool(st["by_fallback"])
         lr = st["last_request"]
@@ -823,20 +832,16 @@ def step_batch(items) -> list:
         ctl0 = members[0][1]
         actor = ctl0.policy.actor
         ops = [op for _, _, op in members]
-        obs = Observation(
-            t=np.array([op.t_new for op in ops]),
-            x_hat=np.stack([op.x_hat for op in ops]),
-            P=np.stack([op.P for op in ops]),
-            u_prev=np.stack([op.u_rx for op in ops]),
-            csi=np.stack([op.G for op in ops]),
-            aoi=np.stack([op.aoi for op in ops]),
-        )
+        # each plant's row goes straight into the actor's bound buffers (no stacked copy)
+        rows = PlantRows((op.x_hat, op.P, op.u_rx, op.G, op.aoi) for op in ops)
         t0 = time.perf_counter_ns()
         try:
-            a_com, a_ctrl = actor.run(obs)
+            a_com, a_ctrl = actor.run(rows)
             t1 = time.perf_counter_ns()
-            # κ(G) of each plant as one plant's step takes it (the same kernel)
-            kap = [kappa(actor.knowledge, actor.sc, op.G, ctl0.kernels) for op in ops]
+            # κ(G) of each plant as one plant's step takes it (the same kernel); with
+            # κ = success it is part of each plant's matching call
+            kap = ([None] * len(ops) if ctl0.policy.fused else
+                   [kappa(actor.knowledge, actor.sc, op.G, ctl0.kernels) for op in ops])
         except Exception:  # decide one by one: a failing plant falls back, the rest go on
             alone.extend(members)
             continue
@@ -860,6 +865,20 @@ def step_batch(items) -> list:
         except Exception as e:
             results[i] = e
     return results
+
+
+def _warm_request(ctl: PlantController, slot: int, reply: dict | None, rng):
+    """A plausible step request of slot ``slot`` after ``reply`` (warm-up only)."""
+    from .schemas import MeasurementBody, StepBody
+
+    sc = ctl.sc
+    csi = (10.0 ** rng.uniform(-9, -1, size=(sc.D, sc.L))).tolist()
+    if reply is None:
+        return StepBody(slot, csi)
+    meas = [MeasurementBody(m, float(rng.standard_normal()))
+            for m, c in enumerate(reply["sensor_channels"]) if c is not None]
+    acks = [n for n, c in enumerate(reply["actuator_channels"]) if c is not None]
+    return StepBody(slot, csi, meas[1:], acks[:-1])
 
 
 def warm_kernels() -> dict:
@@ -978,7 +997,7 @@ class Plants:
                 model_path = self.models_dir / self.model_default.format(scenario=sc.name)
             model = self.models.get(model_path, sc)
             if model.actor is not None:
-                policy = GCAPolicy(model.actor)
+                policy = GCAPolicy(model.actor, self.kernels)
         else:
             if config.model is not None:
                 raise BadInputError("model", f"policy '{config.policy}' takes no model")
@@ -1039,6 +1058,50 @@ class Plants:
         except PolicyError as e:  # its E = 0 design answers on
             log.warning("fallback %s for scenario %s: %s", fb_name, sc.name, e)
         return policy, fallback, error
+
+    WARM_ID = "__warm__"
+    WARM_SLOTS = 16
+
+    def warm_up(self, scenario: str, policy: str, model_path: Path | None = None) -> None:
+        """Step throwaway plants of ``scenario`` with ``policy`` and with its fallback, one
+        by one and two at a time (:func:`step_batch`), for :data:`WARM_SLOTS` slots, and
+        forget them: what runs once per process on the slot path (the interpreter's
+        specialisation of its code, the first calls of the kernels and of the actor's
+        bindings) happens before the service says it is ready, not in a plant's first
+        slot. Never raises (a warm-up that fails leaves the service as it was)."""
+        ids = [f"{self.WARM_ID}{i}" for i in range(3)]
+        try:
+            cfg = PlantConfig(scenario=scenario, policy=policy, seed=0)
+            ctls = [self.build(ids[0], cfg, model_path), self.build(ids[1], cfg, model_path)]
+            if any(c.pending is not None for c in ctls):  # no loss rates: nothing to warm
+                for c in ctls:
+                    c.pending.cancel()
+                return
+            fb = ctls[0].fallback.name
+            if fb != policy:
+                third = self.build(ids[2], PlantConfig(scenario=scenario, policy=fb, seed=0))
+                if third.pending is None:
+                    ctls.append(third)
+                else:
+                    third.pending.cancel()
+            rng = np.random.default_rng(0)
+            last: list = [None] * len(ctls)
+            for s in range(self.WARM_SLOTS):
+                reqs = [_warm_request(c, s, last[i], rng) for i, c in enumerate(ctls)]
+                if s % 2:
+                    out = step_batch([(c, r, None, None) for c, r in zip(ctls, reqs, strict=True)])
+                else:
+                    out = [c.step(r) for c, r in zip(ctls, reqs, strict=True)]
+                for i, res in enumerate(out):
+                    if isinstance(res, Exception):
+                        raise res
+                    last[i] = json.loads(res[0])
+        except Exception as e:  # noqa: BLE001  the plants answer as they would have
+            log.warning("warm-up of %s with %s failed (%s: %s)", scenario, policy,
+                        type(e).__name__, e)
+        finally:
+            for i in ids:
+                self.metrics.forget(i)
 
     def put(self, plant_id: str, config: PlantConfig, model_path: Path | None = None):
         ctl = self.build(plant_id, config, model_path)

@@ -32,6 +32,8 @@ class InprocService:
             models=ModelStore(s.model.intra_op_threads), metrics=self.metrics,
             slot_ms=s.slot.slot_ms,
         )
+        # the slot path run once before the first plant (its first step as its thousandth)
+        self.plants.warm_up(s.scenario, s.policy, s.model.path)
 
     def create(self, plant_id: str, spec: dict) -> dict:
         """PUT /v1/plants/{plant_id}; raises BadInputError or pydantic.ValidationError."""

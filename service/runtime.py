@@ -3,7 +3,8 @@
 ``gca`` runs the exported actor (SPEC §3 interface) and turns its output into an
 assignment outside the graph: weights ``a_com ⊙ κ(G)`` in float64, MBGM
 (:func:`wncs.matching.assign`, pairs with weight ≤ 1e-6 dropped), and the
-commands ``a_ctrl`` for the scheduled actuators only. When the model is
+commands ``a_ctrl`` for the scheduled actuators only; with κ = success all of it in one
+compiled call where the slot kernels are (:class:`wncs.slot.GcaMatch`). When the model is
 missing, corrupt, built for another scenario or raises, the plant answers with
 its scenario's fallback and says so (``fallback: true``); the service keeps serving.
 
@@ -20,6 +21,7 @@ This module must not import torch or the simulator.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import logging
 import math
@@ -54,6 +56,7 @@ from wncs.policies import (
     make_scheduler,
 )
 from wncs.scenario import Scenario
+from wncs.slot import GcaMatch
 
 log = logging.getLogger("service.runtime")
 
@@ -367,8 +370,11 @@ class OnnxActor:
         self.sc = scenario
         self.knowledge = self.metadata.get("knowledge", "success")
         self._bind()
-        # The first run allocates; do it now so the first slot does not pay for it.
+        # The first run of each batch size allocates; do it now so that no slot pays for
+        # it (B = 1, then every size whose binding is kept)
         try:
+            for B in (1, *range(2, MAX_BINDINGS + 2)):
+                self.run(_probe(scenario, B))
             self.run(_probe(scenario))
         except Exception as e:
             if isinstance(e, ModelUnavailableError):
@@ -435,20 +441,27 @@ class OnnxActor:
         self._binds[B] = b
         return b
 
-    def run(self, obs: Observation):
+    def run(self, obs: Observation | PlantRows):
         """a_com (B, M+N, L) and a_ctrl (B, N) in float64, fresh arrays of each call;
         raises on a failing graph (onnxruntime refuses outputs of other shapes than the
-        bound ones) or outputs that are not finite."""
-        B = obs.x_hat.shape[0]
+        bound ones) or outputs that are not finite. ``obs``: an :class:`Observation`, or
+        :class:`PlantRows` (each plant's row written into the bound buffers: the same
+        inputs, without stacking them first)."""
+        if not isinstance(obs, PlantRows):
+            aoi = obs.aoi if obs.aoi is not None else itertools.repeat(None, len(obs.x_hat))
+            obs = PlantRows(zip(obs.x_hat, obs.P, obs.u_prev, obs.csi, aoi, strict=True))
+        B = len(obs)
         with self._lock:
             b = self._one if B == 1 else self._binding(B)
-            # float64 → float32 as astype rounds, into the bound buffers
-            b.x_hat[...] = obs.x_hat
-            b.P[...] = obs.P
-            b.u_prev[...] = obs.u_prev
-            b.csi[...] = obs.csi
-            if b.aoi is not None:
-                b.aoi[...] = obs.aoi
+            # float64 → float32 as astype rounds, row by row into the bound buffers
+            aoi = b.aoi
+            for k, (x_hat, P, u_prev, csi, a) in enumerate(obs):
+                b.x_hat[k] = x_hat
+                b.P[k] = P
+                b.u_prev[k] = u_prev
+                b.csi[k] = csi
+                if aoi is not None:
+                    aoi[k] = a
             self.session.run_with_iobinding(b.io)
             # one float64 copy of both outputs leaves the lock: the buffers are the next call's
             out = b.out.astype(np.float64)
@@ -459,6 +472,13 @@ class OnnxActor:
 
 MAX_BINDINGS = 16
 """Batch sizes beyond B = 1 whose bound buffers an actor keeps."""
+
+
+class PlantRows(list):
+    """The actor's input of B plants as one ``(x_hat, P, u_prev, csi, aoi)`` a plant (the
+    rows of an :class:`Observation`, whose ``t`` the actor does not take):
+    :meth:`OnnxActor.run` copies each row into its bound buffers, so a batch of plants is
+    not stacked into arrays of its own first (the fixed cost of a small batch)."""
 
 
 class _Binding:
@@ -485,11 +505,11 @@ class _Binding:
         self.io = io
 
 
-def _probe(sc: Scenario) -> Observation:
+def _probe(sc: Scenario, B: int = 1) -> Observation:
     return Observation(
-        t=np.zeros(1, dtype=np.int64), x_hat=np.zeros((1, sc.K)), P=np.eye(sc.K)[None],
-        u_prev=np.zeros((1, sc.N)), csi=np.full((1, sc.D, sc.L), 1e-7),
-        aoi=np.zeros((1, sc.D), dtype=np.int64),
+        t=np.zeros(B, dtype=np.int64), x_hat=np.zeros((B, sc.K)),
+        P=np.repeat(np.eye(sc.K)[None], B, axis=0), u_prev=np.zeros((B, sc.N)),
+        csi=np.full((B, sc.D, sc.L), 1e-7), aoi=np.zeros((B, sc.D), dtype=np.int64),
     )
 
 
@@ -517,11 +537,19 @@ class GCAPolicy:
     name = "gca"
     no_contention = False
 
-    def __init__(self, actor: OnnxActor):
+    def __init__(self, actor: OnnxActor, kernels=None):
         self.actor = actor
         self.sc = actor.sc
         self.scheduler = _NoScheduler()
         self.randomised = False
+        # κ = success: κ(G) ⊙ a_com, MBGM and the commands in one call (one plant's work
+        # arrays: a policy object serves one plant)
+        self._fused = GcaMatch(actor.sc, kernels) if actor.knowledge == "success" else None
+
+    @property
+    def fused(self) -> bool:
+        """Whether :meth:`match` computes κ(G) itself (then the caller passes none)."""
+        return self._fused is not None
 
     def reset(self, rngs):
         pass
@@ -541,6 +569,9 @@ class GCAPolicy:
         """(D, u, matching_ns) of one plant from its actor output a_com (M+N, L), a_ctrl (N,);
         ``kappa`` is κ(G) (M+N, L) when the caller computed it (for several plants at once)."""
         t1 = time.perf_counter_ns()
+        if kappa is None and self._fused is not None:
+            D, u = self._fused(a_com, a_ctrl, csi)
+            return D, u, time.perf_counter_ns() - t1
         if kappa is None:
             kappa = knowledge(self.actor.knowledge, self.sc, csi)
         # a_com ⊙ κ(G) in float64, then MBGM; pairs with weight ≤ 1e-6 dropped

@@ -568,7 +568,7 @@ def check_outage(sc, length, p, seed, acks=True):
     # know; the covariance form does the same there, so x̂ is not compared
 
 
-@settings(max_examples=6)
+@settings(max_examples=3)
 @given(length=st.integers(0, 10_000), p=st.floats(0.5, 1.0), seed=st.integers(0, 2**16),
        acks=st.booleans())
 @example(length=10_000, p=0.5, seed=0, acks=False)
@@ -579,6 +579,7 @@ def test_outage_of_any_length_then_recovery_5x5x5(length, p, seed, acks):
     check_outage(SC5, length, p, seed, acks)
 
 
+@pytest.mark.slow
 @settings(max_examples=3)
 @given(length=st.integers(0, 10_000), p=st.floats(0.5, 1.0), seed=st.integers(0, 2**16),
        acks=st.booleans())

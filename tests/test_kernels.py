@@ -207,6 +207,107 @@ def test_success_equals_success_weights(kern, d, l, seed, lo, hi):
         np.testing.assert_array_equal(kappa("success", sc, G), ref)
 
 
+# ---------------------------------------------------------------------------- matching
+
+
+def _weights(rng, d, l, kind):
+    """Weights of one kind: distinct floats, or ties by the dozen (small integers, 0/1, a
+    threshold's neighbours), as κ = 1 and a_com = 0 make them."""
+    if kind == 0:
+        return rng.random((d, l))
+    if kind == 1:
+        return rng.integers(0, 3, (d, l)).astype(np.float64)
+    if kind == 2:
+        return np.where(rng.random((d, l)) < 0.5, 1.0, rng.random((d, l)))
+    return rng.integers(0, 2, (d, l)) * 1e-6 + rng.integers(0, 2, (d, l)) * 1e-7
+
+
+def _kernel_assign(kern, w, drop):
+    n = 4 * max(w.shape)
+    D, ch = np.empty(w.shape, dtype=bool), np.empty(w.shape[0], dtype=np.int64)
+    ok = kern.assign(w, drop, np.empty(n), np.empty(n, dtype=np.int64), np.empty(n, dtype=bool),
+                     D, ch)
+    return ok, D, ch
+
+
+@given(d=st.integers(1, 44), l=st.integers(1, 24), seed=st.integers(0, 2**32 - 1),
+       kind=st.integers(0, 3), drop=st.sampled_from([1e-6, 0.0, -np.inf]))
+def test_assign_equals_scipy(kern, d, l, seed, kind, drop):
+    """The kernel's matching is scipy's: the same assignment, ties included (both run the
+    same solver in the same order), the same pairs dropped, and the channels of D."""
+    from wncs.matching import assign, channel_of
+
+    w = _weights(np.random.default_rng(seed), d, l, kind)
+    ok, D, ch = _kernel_assign(kern, w, drop)
+    assert ok
+    np.testing.assert_array_equal(D, assign(w, drop))
+    np.testing.assert_array_equal(ch, channel_of(D))
+
+
+@given(d=st.integers(1, 5), l=st.integers(1, 5), seed=st.integers(0, 2**32 - 1),
+       kind=st.integers(0, 3))
+def test_assign_is_a_maximum_weight_matching(kern, d, l, seed, kind):
+    """Against brute force over every matching of a small problem: a valid matching of the
+    largest total weight (before the drop)."""
+    import itertools
+
+    w = _weights(np.random.default_rng(seed), d, l, kind)
+    ok, D, _ = _kernel_assign(kern, w, -np.inf)
+    assert ok
+    assert (D.sum(axis=0) <= 1).all() and (D.sum(axis=1) <= 1).all()
+    assert D.sum() == min(d, l)
+    if d >= l:
+        best = max(sum(w[rows[c], c] for c in range(l))
+                   for rows in itertools.permutations(range(d), l))
+    else:
+        best = max(sum(w[r, cols[r]] for r in range(d))
+                   for cols in itertools.permutations(range(l), d))
+    assert w[D].sum() == pytest.approx(best, rel=1e-12, abs=1e-300)
+
+
+def test_assign_refuses_weights_that_are_not_finite(kern):
+    """NaN or ±inf: the kernel says so and the matcher answers what the reference does
+    (scipy raises, or leaves a pair of −inf out)."""
+    from wncs.matching import assign
+    from wncs.slot import Matcher
+
+    for bad in (np.nan, np.inf, -np.inf):
+        w = np.random.default_rng(0).random((4, 3))
+        w[2, 1] = bad
+        assert not _kernel_assign(kern, w, 1e-6)[0]
+        try:
+            ref = assign(w)
+        except ValueError:
+            with pytest.raises(ValueError):
+                Matcher(4, 3, kern)(w)
+        else:
+            np.testing.assert_array_equal(Matcher(4, 3, kern)(w), ref)
+
+
+@given(sc=st.sampled_from([SC5, SC20]), seed=st.integers(0, 2**32 - 1),
+       zeros=st.floats(0.0, 0.5))
+def test_gca_match_equals_the_reference(kern, sc, seed, zeros):
+    """What follows the actor in one call (κ, a_com ⊙ κ, MBGM, the drop, the commands)
+    against GCAPolicy.match's numpy steps: the same assignment and commands, channels as D's."""
+    from wncs.matching import DROP_BELOW, assign
+    from wncs.slot import GcaMatch
+
+    rng = np.random.default_rng(seed)
+    G = 10.0 ** rng.uniform(-10, 0, size=(sc.D, sc.L))
+    a_com = np.where(rng.random((sc.D, sc.L)) < zeros, 0.0, rng.random((sc.D, sc.L)))
+    a_ctrl = rng.standard_normal(sc.N) * 3
+    D_ref = assign(a_com * success_weights(sc, G), DROP_BELOW)
+    u_ref = np.where(D_ref[sc.M:].any(axis=1), a_ctrl, 0.0)
+    bad = a_ctrl.copy()
+    bad[0] = np.nan
+    for k in (kern, None):
+        D, u = GcaMatch(sc, k)(a_com, a_ctrl, G)
+        np.testing.assert_array_equal(D, D_ref)
+        np.testing.assert_array_equal(u, u_ref)
+        D, u = GcaMatch(sc, k)(a_com, bad, G)  # returned as they are: the caller checks
+        np.testing.assert_array_equal(u, np.where(D_ref[sc.M:].any(axis=1), bad, 0.0))
+
+
 # ---------------------------------------------------------------------------- control
 
 

@@ -1,5 +1,6 @@
 """The actor through IOBinding (service.runtime.OnnxActor): buffers per batch size, outputs
-fresh per call, each plant of a batch its own rows; InprocService's body and reply reading."""
+fresh per call, each plant of a batch its own rows, the plant-by-plant feed (PlantRows);
+InprocService's body and reply reading."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from service_helpers import ROOT, comparable, csi_rows, outcome
 from service.controller import Plants, step_batch
 from service.inproc import InprocService
 from service.metrics import Metrics
-from service.runtime import GCAPolicy, ModelStore, OnnxActor
+from service.runtime import GCAPolicy, ModelStore, OnnxActor, PlantRows
 from service.schemas import PlantConfig, StepRequest
 from wncs.policies import Observation
 from wncs.scenario import load
@@ -44,6 +45,63 @@ def plain(actor, obs):
     a_com, a_ctrl = actor.session.run(["a_com", "a_ctrl"],
                                       {k: v.astype(np.float32) for k, v in feeds.items()})
     return a_com.astype(np.float64), a_ctrl.astype(np.float64)
+
+
+# ------------------------------------------------------------------ plant by plant
+# The actor fed plant by plant (PlantRows, as step_batch feeds it): the same outputs, bit
+# for bit, as the stacked Observation of the same plants and as session.run on fresh
+# float32 feeds, for every batch size and after other sizes.
+def plants(rng, B):
+    """B plants' (x_hat, P, u_prev, csi, aoi), each array of its own (as the controllers
+    hold them), float64 and int64."""
+    out = []
+    for _ in range(B):
+        L = rng.normal(size=(SC.K, SC.K))
+        out.append((rng.normal(size=SC.K), L @ L.T + np.eye(SC.K), rng.normal(size=SC.N),
+                    10.0 ** rng.uniform(-10, 0, size=(SC.D, SC.L)),
+                    rng.integers(0, 20, size=SC.D)))
+    return out
+
+
+def stacked(rows):
+    x, P, u, G, a = (np.stack(c) for c in zip(*rows, strict=True))
+    return Observation(t=np.arange(len(rows)), x_hat=x, P=P, u_prev=u, csi=G, aoi=a)
+
+
+def test_rows_equal_the_stacked_observation_bit_for_bit(actor):
+    rng = np.random.default_rng(7)
+    for B in [1, 3, 2, 9, 3, 1, 17, 5]:  # sizes again after others: buffers reused
+        rows = plants(rng, B)
+        r_com, r_ctrl = actor.run(PlantRows(rows))
+        o_com, o_ctrl = actor.run(stacked(rows))
+        assert r_com.shape == (B, SC.D, SC.L) and r_ctrl.shape == (B, SC.N)
+        np.testing.assert_array_equal(r_com, o_com)
+        np.testing.assert_array_equal(r_ctrl, o_ctrl)
+        # and what onnxruntime answers on float32 feeds made apart from both
+        p_com, p_ctrl = plain(actor, stacked(rows))
+        np.testing.assert_array_equal(r_com, p_com)
+        np.testing.assert_array_equal(r_ctrl, p_ctrl)
+
+
+def test_rows_of_other_plants_leave_nothing_behind(actor):
+    """A row written for a plant is that plant's only: a batch after a different one of
+    the same size answers as that batch alone would (fresh buffers: one at a time)."""
+    rng = np.random.default_rng(8)
+    a, b = plants(rng, 4), plants(rng, 4)
+    alone = [actor.run(PlantRows([r])) for r in b]
+    actor.run(PlantRows(a))
+    com, ctrl = actor.run(PlantRows(b))
+    for k, (c1, u1) in enumerate(alone):
+        np.testing.assert_allclose(com[k], c1[0], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(ctrl[k], u1[0], rtol=1e-5, atol=1e-6)
+
+
+def test_rows_of_the_wrong_shape_are_refused(actor):
+    rng = np.random.default_rng(9)
+    rows = plants(rng, 2)
+    rows[1] = (rows[1][0][:-1], *rows[1][1:])  # x_hat one entry short
+    with pytest.raises(ValueError):
+        actor.run(PlantRows(rows))
 
 
 def test_bound_run_equals_session_run_for_any_batch_size(actor):

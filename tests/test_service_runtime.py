@@ -598,3 +598,43 @@ def test_calibrator_in_a_child_process_or_on_a_thread_gives_the_same_rates(small
     assert Calibrator(processes=False).rates(sc, "persistent") == want
     pol = Calibrator().design("persistent+lqr", sc, {})
     assert pol.name == "persistent+lqr" and pol.scheduler.randomised
+
+
+def _stepped_replies(svc, policy: str, slots: int = 40) -> list[dict]:
+    svc.create("w", {"scenario": "L5-N5-M5", "policy": policy, "seed": 5})
+    assert svc.wait_ready("w", 120)
+    rng = np.random.default_rng(9)
+    out, rep = [], None
+    for s in range(slots):
+        meas, acks = outcome(rep, value=float(rng.normal())) if rep is not None else ([], [])
+        rep = svc.step("w", {"slot": s, "csi": csi_rows(rng, D, L, -9, -2),
+                             "measurements": meas, "acks": acks})
+        out.append({k: v for k, v in rep.items() if k != "timing_us"})
+    return out
+
+
+@pytest.mark.parametrize("policy", ["gca", "voi+sa_lqr"])
+def test_the_warm_up_leaves_no_plant_no_series_and_no_trace_in_the_replies(monkeypatch, policy):
+    """The throwaway plants of the start's warm-up are gone (registry, /metrics), and a plant
+    stepped after it answers exactly what it answers in a process without it."""
+    from service.inproc import InprocService
+
+    warm = InprocService()
+    assert not any(p.startswith(Plants.WARM_ID) for p in warm.plants.plants)
+    text = generate_latest(warm.metrics.registry).decode()
+    assert Plants.WARM_ID not in text
+    got = _stepped_replies(warm, policy)
+    monkeypatch.setattr(Plants, "warm_up", lambda self, *a, **k: None)
+    assert got == _stepped_replies(InprocService(), policy)
+    assert Plants.WARM_ID not in generate_latest(warm.metrics.registry).decode()
+
+
+def test_the_warm_up_runs_every_batch_size_the_actor_keeps():
+    """Each batch size the actor keeps bound (B = 1..17) has run once before the first slot."""
+    from service.inproc import InprocService
+    from service.runtime import MAX_BINDINGS
+
+    svc = InprocService()
+    svc.create("a", {"scenario": "L5-N5-M5", "policy": "gca", "seed": 0})
+    actor = svc.plants.get("a").policy.actor
+    assert sorted(actor._binds) == list(range(1, MAX_BINDINGS + 2))

@@ -11,7 +11,12 @@ kernel with ``np.linalg`` inside is barely faster than numpy):
 - :func:`success`: κ(G) = 1 − ε(γ) of every (device, channel) pair
   (:func:`wncs.mappings.success_weights` for one plant);
 - :func:`subset_gain`: the schedule-aware LQR command over the scheduled actuators
-  (:class:`wncs.lqr.SubsetGain` for one plant).
+  (:class:`wncs.lqr.SubsetGain` for one plant);
+- :func:`assign`: MBGM, the maximum-weight assignment of devices to channels by the same
+  solver as scipy's ``linear_sum_assignment`` (the same assignment, ties included), pairs
+  at or below the drop threshold left out (:func:`wncs.matching.assign`);
+- :func:`gca_match`: what follows the GCA actor in one call: κ(G), a_com ⊙ κ(G), MBGM,
+  the drop and the commands of the scheduled actuators.
 
 The functions here are plain Python and are the kernels' source; :func:`warm` compiles
 them with numba (from a cache where one is usable) and :func:`compiled` hands out the
@@ -359,6 +364,151 @@ def subset_gain(Gm, H, x_hat, mask, work, u):
     return True
 
 
+# ---------------------------------------------------------------------------- matching
+
+
+def max_matching(w, transpose, nr, nc, u, v, spc, path, col4row, row4col, sr, sc, remaining):
+    """Maximum-weight assignment of the (nr, nc) problem, nr ≤ nc: ``col4row[i]`` the
+    column of row i. The problem's weight of (i, j) is ``w[i, j]``, or ``w[j, i]`` when
+    ``transpose`` (w then (nc, nr)).
+
+    The shortest augmenting path method (Jonker–Volgenant as Crouse formulates it for
+    rectangular problems) on the costs −w, one row at a time, with the same order of
+    operations and tie-breaking as scipy's ``linear_sum_assignment`` (its C++ solver), so
+    that where several assignments are optimal both pick the same one.
+
+    u (nr,), v, spc, path, row4col (nc,), col4row (nr,), sr (nr,) and sc (nc,) bool,
+    remaining (nc,): work arrays, overwritten. Returns False where a weight is not finite
+    (nothing usable written).
+    """
+    inf = math.inf
+    for i in range(nr):
+        u[i] = 0.0
+        col4row[i] = -1
+        for j in range(nc):
+            x = w[j, i] if transpose else w[i, j]
+            if not (x - x == 0.0):  # NaN or ±inf
+                return False
+    for j in range(nc):
+        v[j] = 0.0
+        path[j] = -1
+        row4col[j] = -1
+    for cur in range(nr):
+        # augmenting_path: Dijkstra from row ``cur`` over the reduced costs
+        min_val = 0.0
+        num = nc
+        for it in range(nc):
+            remaining[it] = nc - it - 1
+        for i in range(nr):
+            sr[i] = False
+        for j in range(nc):
+            sc[j] = False
+            spc[j] = inf
+        i = cur
+        sink = -1
+        while sink == -1:
+            index = -1
+            lowest = inf
+            sr[i] = True
+            for it in range(num):
+                j = remaining[it]
+                c = -(w[j, i] if transpose else w[i, j])
+                r = min_val + c - u[i] - v[j]
+                if r < spc[j]:
+                    path[j] = i
+                    spc[j] = r
+                if spc[j] < lowest or (spc[j] == lowest and row4col[j] == -1):
+                    lowest = spc[j]
+                    index = it
+            min_val = lowest
+            if min_val == inf or index < 0:
+                return False
+            j = remaining[index]
+            if row4col[j] == -1:
+                sink = j
+            else:
+                i = row4col[j]
+            sc[j] = True
+            num -= 1
+            remaining[index] = remaining[num]
+        # the dual variables, then the augmentation along the path
+        u[cur] += min_val
+        for i in range(nr):
+            if sr[i] and i != cur:
+                u[i] += min_val - spc[col4row[i]]
+        for j in range(nc):
+            if sc[j]:
+                v[j] -= min_val - spc[j]
+        j = sink
+        while True:
+            i = path[j]
+            row4col[j] = i
+            k = col4row[i]
+            col4row[i] = j
+            j = k
+            if i == cur:
+                break
+    return True
+
+
+def assign(w, drop_below, work, iwork, bwork, D, ch):
+    """MBGM of one plant (:func:`wncs.matching.assign`): the maximum-weight assignment of
+    devices (rows of w, (Dn, L)) to channels, pairs of weight ≤ ``drop_below`` dropped,
+    into ``D`` (Dn, L) bool (written whole) and ``ch`` (Dn,) int64 (the channel of each
+    device, −1 none).
+
+    work (≥ 4·max(Dn, L),) float64, iwork (≥ 4·max(Dn, L),) int64, bwork (≥ 2·max(Dn, L),)
+    bool: work arrays. Returns False where a weight is not finite (D and ch not written).
+    """
+    Dn, L = w.shape
+    transpose = L < Dn
+    nr, nc = (L, Dn) if transpose else (Dn, L)
+    u, v, spc = work[:nr], work[nr:nr + nc], work[nr + nc:nr + 2 * nc]
+    path, row4col = iwork[:nc], iwork[nc:2 * nc]
+    col4row, remaining = iwork[2 * nc:2 * nc + nr], iwork[2 * nc + nr:3 * nc + nr]
+    sr, sc = bwork[:nr], bwork[nr:nr + nc]
+    if not max_matching(w, transpose, nr, nc, u, v, spc, path, col4row, row4col, sr, sc,
+                        remaining):
+        return False
+    for d in range(Dn):
+        ch[d] = -1
+        for l in range(L):
+            D[d, l] = False
+    for i in range(nr):
+        j = col4row[i]
+        d, l = (j, i) if transpose else (i, j)
+        if w[d, l] > drop_below:
+            D[d, l] = True
+            ch[d] = l
+    return True
+
+
+def gca_match(G, snr_per_gain, rate, blocklength, a_com, a_ctrl, M, drop_below, work,
+              iwork, bwork, W, D, ch, u):
+    """What follows the GCA actor in one plant's slot: κ(G) (:func:`success`), the weights
+    a_com ⊙ κ(G) into ``W``, MBGM (:func:`assign`, pairs ≤ ``drop_below`` dropped) into
+    ``D`` and ``ch``, and the commands ``u`` (N,): a_ctrl for the actuators (rows M..) that
+    got a channel, 0 for the others.
+
+    Returns 0; 1 where a weight is not finite; 2 where a command is not finite.
+    """
+    success(G, snr_per_gain, rate, blocklength, W)
+    Dn, L = W.shape
+    for d in range(Dn):
+        for l in range(L):
+            W[d, l] = a_com[d, l] * W[d, l]
+    if not assign(W, drop_below, work, iwork, bwork, D, ch):
+        return 1
+    N = u.shape[0]
+    bad = False
+    for n in range(N):
+        x = a_ctrl[n] if ch[M + n] >= 0 else 0.0
+        u[n] = x
+        if not (x - x == 0.0):
+            bad = True
+    return 2 if bad else 0
+
+
 # ---------------------------------------------------------------------------- compilation
 
 _f8_1, _f8_2 = "float64[::1]", "float64[:, ::1]"
@@ -372,9 +522,17 @@ SIGNATURES = {
                  f"{_f8_2}, {_f8_2}, {_f8_1})",
     "success": f"void({_f8_2}, float64, float64, float64, {_f8_2})",
     "subset_gain": f"boolean({_f8_2}, {_f8_2}, {_f8_1}, boolean[::1], {_f8_2}, {_f8_1})",
+    "max_matching": f"boolean({_f8_2}, boolean, int64, int64, {_f8_1}, {_f8_1}, {_f8_1}, "
+                    "int64[::1], int64[::1], int64[::1], boolean[::1], boolean[::1], int64[::1])",
+    "assign": f"boolean({_f8_2}, float64, {_f8_1}, int64[::1], boolean[::1], boolean[:, ::1], "
+              "int64[::1])",
+    "gca_match": f"int64({_f8_2}, float64, float64, float64, {_f8_2}, {_f8_1}, int64, float64, "
+                 f"{_f8_1}, int64[::1], boolean[::1], {_f8_2}, boolean[:, ::1], int64[::1], "
+                 f"{_f8_1})",
 }
 _PLAIN = {"_ndtr": _ndtr, "sqrt_slot": sqrt_slot, "cov_costs": cov_costs, "success": success,
-          "subset_gain": subset_gain}
+          "subset_gain": subset_gain, "max_matching": max_matching, "assign": assign,
+          "gca_match": gca_match}
 
 
 class Compiled:
@@ -497,6 +655,14 @@ def _first_calls(funcs: dict) -> None:
     funcs["subset_gain"](e, e, np.ones(K), np.ones(K, dtype=bool), np.empty((K, K + 1)),
                          np.empty(K))
     funcs["_ndtr"](0.0)
+    w = np.array([[0.5, 0.2], [0.1, 0.9], [0.3, 0.3]])
+    ws, iw, bw = np.empty(12), np.empty(12, dtype=np.int64), np.empty(6, dtype=bool)
+    D, ch = np.empty((3, 2), dtype=bool), np.empty(3, dtype=np.int64)
+    funcs["assign"](w, 1e-6, ws, iw, bw, D, ch)
+    funcs["assign"](np.ascontiguousarray(w.T), 1e-6, ws, iw, bw, np.empty((2, 3), dtype=bool),
+                    np.empty(2, dtype=np.int64))
+    funcs["gca_match"](np.full((3, 2), 1e-7), 1e8, 2.0, 200.0, w, np.ones(1), 2, 1e-6, ws, iw,
+                       bw, np.empty((3, 2)), D, ch, np.empty(1))
 
 
 def _cache_for(py_func, cache_dir: str):

@@ -3,9 +3,12 @@
 The service decides one plant at a time on unbatched arrays. :class:`OnePlant` gives each
 baseline policy's schedule and commands for one plant as ``Policy.act`` does for a batch
 of one, on the compiled kernels of :mod:`wncs.kernels` where they are compiled (κ(G), the
-schedule-aware gain) and on the numpy functions otherwise; the matching is
-:func:`wncs.matching.assign` (scipy's assignment solver) in both. A scheduler without a
-one-plant form here (the randomised ones, which keep memory) runs its batched
+schedule-aware gain, the matching) and on the numpy functions otherwise; the matching is
+:func:`wncs.matching.assign` (scipy's assignment solver) on the references and
+:func:`wncs.kernels.assign` (the same solver, the same assignment) on the kernels.
+:class:`GcaMatch` is what follows the GCA actor in one kernel call: κ(G) ⊙ a_com, the
+matching, the pairs ≤ 1e-6 dropped and the commands of the scheduled actuators. A
+scheduler without a one-plant form here (the randomised ones, which keep memory) runs its batched
 ``schedule`` on a batch of one.
 
 Nothing here keeps state between slots; one :class:`OnePlant` may serve the plants that
@@ -62,6 +65,65 @@ def kappa(kind: str, sc: Scenario, G, kernels=None):
     return knowledge(kind, sc, G[None])[0]
 
 
+class Matcher:
+    """MBGM of one (Dn, L) problem on the kernel (:func:`wncs.kernels.assign`) with its
+    work arrays held here; :func:`wncs.matching.assign` where ``kernels`` is None. One
+    matcher serves one thread at a time."""
+
+    def __init__(self, Dn: int, L: int, kernels=None):
+        self.kernels = kernels
+        n = 4 * max(Dn, L)
+        self._work, self._iwork = np.empty(n), np.empty(n, dtype=np.int64)
+        self._bwork = np.empty(n, dtype=bool)
+        self.ch = np.empty(Dn, dtype=np.int64)  # the channels of the last call, −1 none
+
+    def __call__(self, w, drop_below: float = DROP_BELOW):
+        """D (Dn, L) bool, a fresh array: the assignment of the weights w (Dn, L)."""
+        k = self.kernels
+        if k is not None:
+            if not (w.flags.c_contiguous and w.dtype == np.float64):
+                w = np.ascontiguousarray(w, dtype=np.float64)
+            D = np.empty(w.shape, dtype=bool)
+            if k.assign(w, drop_below, self._work, self._iwork, self._bwork, D, self.ch):
+                return D
+        return assign(w, drop_below)  # the reference (raises on weights that are not finite)
+
+
+class GcaMatch:
+    """What follows the GCA actor in one plant's slot, κ(G) = 1 − ε(γ) (knowledge
+    ``success``): the weights a_com ⊙ κ(G), MBGM with pairs ≤ 1e-6 dropped, and the
+    commands a_ctrl of the actuators that got a channel, 0 for the others. One kernel
+    call (:func:`wncs.kernels.gca_match`) where ``kernels`` is given, else the numpy
+    references (:func:`success`, :func:`wncs.matching.assign`), with the same result."""
+
+    def __init__(self, sc: Scenario, kernels=None):
+        self.sc, self.kernels = sc, kernels
+        self._radio = _radio(sc.p_max_dbm, sc.noise_dbm, sc.rate, sc.blocklength)
+        self._matcher = Matcher(sc.D, sc.L, kernels)
+        self._W = np.empty((sc.D, sc.L))
+
+    def __call__(self, a_com, a_ctrl, G):
+        """(D (M+N, L) bool, u (N,)), fresh arrays; a_com (M+N, L) and a_ctrl (N,) the
+        actor's outputs, G (M+N, L) the CSI. Commands that are not finite are returned as
+        they are (the caller checks them); weights that are not finite raise ValueError."""
+        k = self.kernels
+        sc = self.sc
+        if k is not None:
+            f = np.ascontiguousarray
+            m = self._matcher
+            D = np.empty((sc.D, sc.L), dtype=bool)
+            u = np.empty(sc.N)
+            st = k.gca_match(f(G, dtype=np.float64), *self._radio,
+                             f(a_com, dtype=np.float64), f(a_ctrl, dtype=np.float64), sc.M,
+                             DROP_BELOW, m._work, m._iwork, m._bwork, self._W, D, m.ch, u)
+            if st != 1:
+                return D, u
+            # weights that are not finite: the reference says why
+        w = a_com * success(sc, G)
+        D = assign(w, DROP_BELOW)
+        return D, np.where(D[sc.M:].any(axis=1), a_ctrl, 0.0)
+
+
 class OnePlant:
     """``policy.act`` for one plant, split into :meth:`schedule` and :meth:`control`.
 
@@ -93,6 +155,7 @@ class OnePlant:
             self._control = self._batched_control
         self._v_diag = np.ascontiguousarray(np.diag(sc.V))
         self._M = sc.M
+        self._assign = Matcher(sc.D, sc.L, kernels)
 
     # ---------------------------------------------------------------- schedulers
     def schedule(self, t: int, x_hat, P, u_prev, G, aoi):
@@ -104,12 +167,12 @@ class OnePlant:
         # MBGM on (AoI_d + 1)·(1 − ε(γ_dl))
         w = success(self.sc, G, self.kernels)
         w *= (aoi + 1.0)[:, None]
-        return assign(w, DROP_BELOW)
+        return self._assign(w, DROP_BELOW)
 
     def _alt_aoi(self, t, x_hat, P, u_prev, G, aoi):
         w = success(self.sc, G, self.kernels)
         w *= self.policy.scheduler.device_weights(aoi[None])[0][:, None]
-        return assign(w, DROP_BELOW)
+        return self._assign(w, DROP_BELOW)
 
     def _voi(self, t, x_hat, P, u_prev, G, aoi):
         s = self.policy.scheduler
@@ -121,10 +184,10 @@ class OnePlant:
         v_a = (x_hat @ (sc.B.T @ s.SA).T) ** 2 / (np.diag(sc.R) + s.bSb)
         w = success(sc, G, self.kernels)
         w *= (np.concatenate([v_s, v_a]) + 1e-3)[:, None]
-        return assign(w, DROP_BELOW)
+        return self._assign(w, DROP_BELOW)
 
     def _csi_greedy(self, t, x_hat, P, u_prev, G, aoi):
-        return assign(G, -np.inf)  # every matched pair kept
+        return self._assign(G, -np.inf)  # every matched pair kept
 
     def _aoi_greedy(self, t, x_hat, P, u_prev, G, aoi):
         return priority_allocation(aoi[None], G[None])[0]

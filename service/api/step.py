@@ -119,34 +119,97 @@ def handle_step(svc: Services, plant_id: str, raw: bytes, authorization: bytes |
     return handle_steps(svc, [(plant_id, raw, authorization, t_recv)])[0]
 
 
-class StepBatcher:
-    """Steps together the requests that arrive in the same event-loop iteration.
+MAX_BATCH = 16
+"""The most requests one batch holds; a request beyond it opens the next batch."""
+MAX_WAIT_NS = 5_000_000
+"""The longest a request waits for its batch, whatever its plant's budget (5 ms)."""
 
-    A request's handler waits for the batch; the batch runs as the next callback of
-    the loop, after the other connections that were readable at the same moment have
-    read their requests. Off peak that is one request (one loop hop more than calling
-    :func:`handle_step`); under load the batch grows with the queue, and the actor
-    runs once for all its plants instead of once each, and its cost hardly grows with
-    the batch (``benchmarks/step_latency.py``, (a′) and (c)).
+
+class StepBatcher:
+    """Steps together the requests that arrive within a short window.
+
+    A request that finds no batch open opens one; its handler waits for the batch. The
+    batch runs when the first of its requests has waited ``slot.batch_window`` of its
+    plant's slot budget, :data:`MAX_WAIT_NS` at most (each request's wait counts from its
+    receipt, ``t_recv``, as its ``deadline_met`` does), or at once when every active plant
+    (one that sent a step within its last two slot budgets) has a request in it (no other
+    request is due soon: a lone paced plant never waits), when it holds :data:`MAX_BATCH`,
+    or when a request for an unknown plant arrives (its 404 does not wait). With a window
+    of 0 the batch runs as the next callback of the loop, after the other connections
+    that were readable at the same moment have read their requests. Paced plants, whose
+    requests are spread over the slot, share actor runs through the window (one actor run
+    for the batch; its cost hardly grows with the batch, ``benchmarks/step_latency.py``,
+    (a′) and (c); ``benchmarks/service_cpu_at.py --windows`` measures the window).
     """
+
+    clock = staticmethod(time.perf_counter_ns)
 
     def __init__(self, svc: Services):
         self.svc = svc
         self._pending: list = []
+        self._last: dict[str, int] = {}  # each plant's latest receipt (t_recv)
+        self._expect: set[str] = set()  # active plants with no request in the open batch
+        self._close_ns: int | None = None  # when the open batch's timer fires
+        self._timer = None  # its handle (call_later or call_soon)
 
     async def step(self, plant_id: str, raw: bytes, authorization: bytes | None,
                    t_recv: int) -> tuple[int, bytes, list]:
-        if not self.svc.settings.slot.batch:
+        slot = self.svc.settings.slot
+        if not slot.batch:
             return handle_step(self.svc, plant_id, raw, authorization, t_recv)
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
-        if not self._pending:
-            loop.call_soon(self._run)
         self._pending.append(((plant_id, raw, authorization, t_recv), fut))
+        if slot.batch_window <= 0:
+            if len(self._pending) == 1:
+                self._timer = loop.call_soon(self._run)
+        else:
+            self._arm(loop, plant_id, t_recv, slot.batch_window)
         return await fut
+
+    def _arm(self, loop, plant_id: str, t_recv: int, share: float) -> None:
+        plants = self.svc.plants.plants
+        ctl = plants.get(plant_id)
+        if ctl is not None:
+            self._last[plant_id] = t_recv
+        if self._close_ns == 0:
+            return  # already due at once
+        if len(self._pending) == 1:
+            self._expect = self._active(plants, t_recv)
+        self._expect.discard(plant_id)
+        if ctl is None or len(self._pending) >= MAX_BATCH or not self._expect:
+            close_ns = 0
+        else:
+            close_ns = t_recv + min(int(share * ctl.slot_ms * 1e6), MAX_WAIT_NS)
+            if self._close_ns is not None and close_ns >= self._close_ns:
+                return
+        if self._timer is not None:
+            self._timer.cancel()
+        self._close_ns = close_ns
+        delay = (close_ns - self.clock()) / 1e9
+        self._timer = (loop.call_later(delay, self._run) if close_ns and delay > 0
+                       else loop.call_soon(self._run))
+
+    def _active(self, plants: dict, now: int) -> set[str]:
+        """The plants that sent a step within their last two slot budgets (paced plants,
+        whose next request may come within the window); the others are forgotten."""
+        active = set()
+        for pid, t in list(self._last.items()):
+            ctl = plants.get(pid)
+            if ctl is not None and now - t <= 2e6 * ctl.slot_ms:
+                active.add(pid)
+            else:
+                del self._last[pid]
+        return active
 
     def _run(self) -> None:
         batch, self._pending = self._pending, []
+        self._expect, self._close_ns = set(), None
+        if self._timer is not None:
+            self._timer.cancel()  # run early: by call_soon while a timer was set
+            self._timer = None
+        if not batch:
+            return
         try:
             results = handle_steps(self.svc, [req for req, _ in batch])
         except Exception:  # never leave a request waiting
