@@ -1,20 +1,27 @@
-"""Scale-out: service CPU per plant-slot with 1, 2 and 4 instances under one zenoh router,
+"""Scale-out: service CPU per plant-slot with 1, 2 and 4 instances under zenoh routers,
 and the router's CPU per routed message: one run.
 
-    python -m benchmarks.scale_out [--plants 8] [--windows 12] [--rounds 20]
-        [--out docs/results/scale-out.md]
+    python -m benchmarks.scale_out [--plants 8] [--plants-per-instance K] [--windows 12]
+        [--rounds 20] [--out docs/results/scale-out.md]
 
-One router (``python -m service router``) and three clusters on it: 1, 2 and 4 instances
-(``python -m service --instances …``, zenoh clients of the router), each serving
-``--plants`` plants of L5-N5-M5 with the policy ``gca``, created through the cluster's
-first instance (the 307s followed) and driven over the router by key, in aggregated JSON
-frames, in lock-step rounds (every plant's uplink sent, then every downlink awaited). The
-clusters take turns window by window, so that all see the same machine. One sample a
-window: the CPU of the cluster's instances (the sum of their threads' run time,
-/proc/PID/task/*/schedstat) over its plant-slots, and the router's CPU over the messages it
-routed (one uplink and one downlink a plant-slot). Beside it, the driver's own CPU (this
-process: the simulated radios and its zenoh session) per plant-slot. Loopback, one machine:
-the driver, the router and the instances share its cores.
+Clusters of 1, 2 and 4 instances, each under a router of its own (``python -m service
+router``; an instance refuses to join a network where instances shard by other names),
+the instances ``python -m service --instances …``, zenoh clients of it. Two tables: a
+fixed total (``--plants`` plants over each cluster: what splitting one fleet costs) and,
+with ``--plants-per-instance K``, a fixed share (K, 2K and 4K plants over 1, 2 and 4
+instances: how a site grows); a configuration in both is one cluster. Plants of L5-N5-M5
+with the policy ``gca``, created through the cluster's first instance (the 307s followed)
+and driven over the router by key, in aggregated JSON frames, in lock-step rounds (every
+plant's uplink sent, then every downlink awaited). The clusters take turns window by
+window, so that all see the same machine. One sample a window: the CPU of the cluster's
+instances (the sum of their threads' run time, /proc/PID/task/*/schedstat) over its
+plant-slots, and the router's CPU over the messages it routed (one uplink and one downlink
+a plant-slot). Each table's efficiency is against its own 1-instance cluster of the same
+run. Beside it, the driver's own CPU (this process: the simulated radios and its zenoh
+session) per plant-slot, the instances' CPU by thread (event loop, zenoh), their
+wake-ups, the slots they stepped together (``wncs_step_batch_size``), and what an idle
+instance costs. Loopback, one machine: the driver, the routers and the instances share
+its cores.
 """
 
 from __future__ import annotations
@@ -46,6 +53,60 @@ def _cpu_ns(pids) -> int:
     return sum(sum(service_threads_ns(p).values()) for p in pids)
 
 
+def _rusage_s(pids) -> float:
+    """User + system CPU seconds of the processes (their rusage, /proc/PID/stat)."""
+    total = 0.0
+    for pid in pids:
+        with open(f"/proc/{pid}/stat") as f:
+            parts = f.read().rsplit(")", 1)[1].split()
+        total += (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
+    return total
+
+
+def _threads(pids) -> dict[str, int]:
+    """Run time (ns) of the processes' threads, summed by role: ``loop`` (the event loop's
+    thread: the slot path, HTTP, the zenoh callbacks' hand-over), ``zenoh`` (zenoh's
+    runtime: net, rx, tx, app, acc threads) and ``other``."""
+    out = {"loop": 0, "zenoh": 0, "other": 0}
+    for pid in pids:
+        for name, ns in service_threads_ns(pid).items():
+            role = ("loop" if name == "python" else "zenoh"
+                    if name.split("-")[0] in ("net", "rx", "tx", "app", "acc") else "other")
+            out[role] += ns
+    return out
+
+
+def _wakeups(pids) -> int:
+    """Voluntary context switches of the processes' threads so far (each a wake-up)."""
+    n = 0
+    for pid in pids:
+        for t in os.listdir(f"/proc/{pid}/task"):
+            try:
+                with open(f"/proc/{pid}/task/{t}/status") as f:
+                    n += int(f.read().split("voluntary_ctxt_switches:")[1].split()[0])
+            except (OSError, IndexError, ValueError):
+                continue
+    return n
+
+
+def _batches(urls) -> tuple[float, float]:
+    """(sum, count) of wncs_step_batch_size over the instances' /metrics."""
+    import httpx
+
+    total = count = 0.0
+    for url in urls:
+        for line in httpx.get(url + "/metrics", timeout=10).text.splitlines():
+            if line.startswith("wncs_step_batch_size_sum"):
+                total += float(line.split()[-1])
+            elif line.startswith("wncs_step_batch_size_count"):
+                count += float(line.split()[-1])
+    return total, count
+
+
+def _loadavg() -> str:
+    return " ".join(f"{x:.1f}" for x in os.getloadavg())
+
+
 def _router(port: int) -> subprocess.Popen:
     proc = subprocess.Popen(
         with_parent([sys.executable, "-m", "service", "router", "--listen",
@@ -62,17 +123,35 @@ def _router(port: int) -> subprocess.Popen:
     raise RuntimeError("the router did not listen within 30 s")
 
 
+def _configs(plants: int, per_instance: int | None) -> list[tuple[int, int]]:
+    """(instances, plants) of every cluster: the fixed total (``plants`` over 1, 2 and 4
+    instances), then, with ``per_instance``, the fixed plants per instance (1, 2 and 4
+    times it); a configuration in both is one cluster."""
+    out = [(n, plants) for n in SIZES]
+    if per_instance:
+        out += [(n, per_instance * n) for n in SIZES]
+    return list(dict.fromkeys(out))
+
+
+def _key(n: int, plants: int) -> str:
+    return f"{n}x{plants}"
+
+
 def run(plants: int, windows: int, rounds: int, policy: str = "gca",
-        name: str = "L5-N5-M5") -> dict:
+        name: str = "L5-N5-M5", per_instance: int | None = None) -> dict:
     sc = load(scenario_path(name))
-    zport = free_port()
-    endpoint = f"tcp/127.0.0.1:{zport}"
-    router = _router(zport)
     services: list[ServiceProcess] = []
+    routers: list[subprocess.Popen] = []
     try:
         clusters = []
-        for n in SIZES:
-            names = [f"c{n}-{i}" for i in range(n)]
+        for n, n_plants in _configs(plants, per_instance):
+            # a router a cluster: an instance refuses to join a network where instances
+            # of another rule answer
+            zport = free_port()
+            endpoint = f"tcp/127.0.0.1:{zport}"
+            routers.append(_router(zport))
+            router = routers[-1]
+            names = [f"c{n}x{n_plants}-{i}" for i in range(n)]
             procs = []
             for inst in names:
                 svc = ServiceProcess(free_port(), [
@@ -83,20 +162,25 @@ def run(plants: int, windows: int, rounds: int, policy: str = "gca",
                 procs.append(svc)
             tr = ZenohTransport(endpoint, create_url=procs[0].url, frames="aggregated",
                                 encoding="json")
-            ids = [f"n{n}_p{i}" for i in range(plants)]
+            ids = [f"n{n}x{n_plants}_p{i}" for i in range(n_plants)]
             for pid in ids:
                 tr.create(pid, {"scenario": sc.name, "policy": policy, "seed": 0}, sc.M,
                           sc.N, settle_s=0.0)
             spread = {inst: sum(owner_by_rule(p, names) == inst for p in ids) for inst in names}
-            clusters.append({"n": n, "procs": procs, "tr": tr, "ids": ids, "loop": Loop(sc, plants),
-                             "spread": spread, "cpu": [], "router": [], "driver": [],
-                             "round_ms": [], "missed": 0})
+            clusters.append({"n": n, "plants": n_plants, "procs": procs,
+                             "router": router.pid, "tr": tr,
+                             "ids": ids, "loop": Loop(sc, n_plants),
+                             "spread": spread, "cpu": [], "routing": [], "driver": [],
+                             "round_ms": [], "missed": 0, "roles": [], "wakeups": [],
+                             "rusage": [],
+                             "batches": (0.0, 0.0)})
         time.sleep(1.0)  # the declarations reach the router
 
         def window(c, record: bool):
             tr, ids, loop = c["tr"], c["ids"], c["loop"]
             pids = [p.proc.pid for p in c["procs"]]
-            s0, r0, d0 = _cpu_ns(pids), _cpu_ns([router.pid]), time.process_time_ns()
+            th0, w0, u0 = _threads(pids), _wakeups(pids), _rusage_s(pids)
+            s0, r0, d0 = _cpu_ns(pids), _cpu_ns([c["router"]]), time.process_time_ns()
             for _ in range(rounds):
                 t0 = time.perf_counter()
                 for pid, body in zip(ids, loop.bodies(), strict=True):
@@ -115,75 +199,197 @@ def run(plants: int, windows: int, rounds: int, policy: str = "gca",
             if record:
                 slots = rounds * len(ids)
                 c["cpu"].append((_cpu_ns(pids) - s0) / slots / 1e3)
-                c["router"].append((_cpu_ns([router.pid]) - r0) / (2 * slots) / 1e3)
+                c["routing"].append((_cpu_ns([c["router"]]) - r0) / (2 * slots) / 1e3)
                 c["driver"].append((time.process_time_ns() - d0) / slots / 1e3)
+                c["rusage"].append((_rusage_s(pids) - u0) / slots * 1e6)
+                th1 = _threads(pids)
+                c["roles"].append({k: (th1[k] - th0[k]) / slots / 1e3 for k in th1})
+                c["wakeups"].append((_wakeups(pids) - w0) / slots)
 
         for c in clusters:  # warm-up: the plants' first slots, the caches
             window(c, False)
         # what an instance costs doing nothing (zenoh's own threads, the event loop)
         every = [p.proc.pid for c in clusters for p in c["procs"]]
-        i0, t0 = _cpu_ns(every), time.perf_counter()
+        i0, iw0, t0 = _threads(every), _wakeups(every), time.perf_counter()
         time.sleep(3.0)
-        idle = (_cpu_ns(every) - i0) / len(every) / (time.perf_counter() - t0) / 1e3
+        dt = time.perf_counter() - t0
+        i1 = _threads(every)
+        idle_roles = {k: (i1[k] - i0[k]) / len(every) / dt / 1e3 for k in i1}
+        idle = sum(idle_roles.values())
+        idle_wakeups = (_wakeups(every) - iw0) / len(every) / dt
+        b0 = [_batches([p.url for p in c["procs"]]) for c in clusters]
         for w in range(windows):
-            for c in clusters[w % 3:] + clusters[:w % 3]:
+            k = w % len(clusters)
+            for c in clusters[k:] + clusters[:k]:
                 window(c, True)
-        for c in clusters:
+        for c, before in zip(clusters, b0, strict=True):
+            after = _batches([p.url for p in c["procs"]])
+            c["batches"] = (after[0] - before[0], after[1] - before[1])
             c["tr"].close()
     finally:
         for svc in services:
             svc.stop()
-        router.terminate()
-        router.wait(30)
-    out = {"idle_cpu_us_per_instance_s": idle}
-    base = float(np.median(clusters[0]["cpu"]))
+        for router in routers:
+            router.terminate()
+            router.wait(30)
+    out = {"idle_cpu_us_per_instance_s": idle, "idle_roles_us_per_instance_s": idle_roles,
+           "idle_wakeups_per_instance_s": idle_wakeups, "runs": {}, "tables": {}}
     for c in clusters:
         med = float(np.median(c["cpu"]))
-        out[str(c["n"])] = {
-            "service_cpu_us": stats(c["cpu"]), "router_cpu_us_per_msg": stats(c["router"]),
+        bsum, bcount = c["batches"]
+        out["runs"][_key(c["n"], c["plants"])] = {
+            "instances": c["n"], "plants": c["plants"],
+            "service_cpu_us": stats(c["cpu"]), "router_cpu_us_per_msg": stats(c["routing"]),
             "driver_cpu_us": stats(c["driver"]), "round_ms": stats(c["round_ms"]),
-            "plant_slots_per_cpu_s": 1e6 / med, "efficiency": base / med,
-            "missed": c["missed"], "spread": c["spread"]}
+            "plant_slots_per_cpu_s": 1e6 / med,
+            "rusage_cpu_us": stats(c["rusage"]),
+            "missed": c["missed"], "spread": c["spread"],
+            "roles_us": {k: float(np.median([r[k] for r in c["roles"]]))
+                         for k in ("loop", "zenoh", "other")},
+            "wakeups_per_plant_slot": float(np.median(c["wakeups"])),
+            "mean_batch": bsum / bcount if bcount else None}
+    tables = {"fixed_total": [(n, plants) for n in SIZES]}
+    if per_instance:
+        tables["fixed_per_instance"] = [(n, per_instance * n) for n in SIZES]
+    for t, rows in tables.items():
+        out["tables"][t] = efficiency(out["runs"], [_key(*r) for r in rows])
     return out
+
+
+def efficiency(runs: dict, keys: list[str]) -> dict:
+    """A table's rows (run keys, the first of 1 instance) with the efficiency of each
+    against the first: its plant-slots per service CPU-second over the first's, by the
+    threads' run time and by rusage (medians over the windows)."""
+    base, base_ru = (runs[keys[0]]["service_cpu_us"]["p50"],
+                     runs[keys[0]]["rusage_cpu_us"]["p50"])
+    return {"rows": keys,
+            "efficiency": [base / runs[k]["service_cpu_us"]["p50"] for k in keys],
+            "rusage_efficiency": [base_ru / runs[k]["rusage_cpu_us"]["p50"] for k in keys]}
+
+
+def _row(r: dict, eff: float) -> str:
+    s, rt, d, rd = (r["service_cpu_us"], r["router_cpu_us_per_msg"], r["driver_cpu_us"],
+                    r["round_ms"])
+    return (f"| {r['instances']} | {r['plants']} | "
+            f"{', '.join(str(v) for v in r['spread'].values())} | "
+            f"{s['p50']:.0f} (p99 {s['p99']:.0f}) | {r['plant_slots_per_cpu_s']:.0f} | "
+            f"{eff:.2f} | {rt['p50']:.1f} (p99 {rt['p99']:.1f}) | "
+            f"{d['p50']:.0f} | {rd['p50']:.1f} | {r['missed']} |")
+
+
+_HEAD = ("| instances | plants | plants per instance | service CPU per plant-slot (µs) | "
+         "plant-slots per service CPU-second | efficiency against 1 | router CPU per "
+         "message (µs) | driver CPU per plant-slot (µs) | round (ms) | missed |\n"
+         "|---|---|---|---|---|---|---|---|---|---|")
+
+
+def _goal(table: dict, runs: dict) -> str:
+    """Whether each cluster of more than one instance keeps the efficiency within 10 %."""
+    parts = [f"{'met' if e >= 0.9 else 'not met'} with {runs[k]['instances']} instances "
+             f"({e:.2f})" for k, e in zip(table["rows"], table["efficiency"], strict=True)
+             if runs[k]["instances"] > 1]
+    return ", ".join(parts)
 
 
 def report(res: dict) -> str:
     a = res["args"]
+    c = res["clusters"]
+    runs, tables = c["runs"], c["tables"]
+    fixed, weak = tables["fixed_total"], tables.get("fixed_per_instance")
     lines = [
-        "# Scale-out: instances under one zenoh router",
+        "# Scale-out: instances under zenoh routers",
         "",
-        f"`{res['command']}` ({res['machine']}; {res['when']}). {a['plants']} plants of "
-        f"L5-N5-M5 (`{a['policy']}`) a cluster, {a['windows']} windows of {a['rounds']} lock-step "
-        "rounds each, the clusters taking turns; aggregated JSON frames over one router "
-        "on loopback. Medians over the windows (p99 beside).",
+        f"`{res['command']}` ({res['machine']}; {res['when']}; commit {res.get('commit')}; "
+        f"load average before the run {res.get('loadavg', '?')}, after it "
+        f"{res.get('loadavg_after', '?')}). Plants of L5-N5-M5 (`{a['policy']}`), "
+        f"{a['windows']} windows of {a['rounds']} lock-step rounds each, the clusters "
+        "taking turns window by window; aggregated JSON frames over one router a cluster, "
+        "on loopback. Medians over the windows (p99 beside). Service CPU: the run time of "
+        "the instances' own threads (/proc/PID/task/*/schedstat). The efficiency of a row: "
+        "its plant-slots per service CPU-second over those of the table's 1-instance row, "
+        "both from this run.",
         "",
-        "| instances | plants per instance | service CPU per plant-slot (µs) | plant-slots "
-        "per service CPU-second | efficiency against 1 | router CPU per message (µs) | "
-        "driver CPU per plant-slot (µs) | round (ms) | missed |",
-        "|---|---|---|---|---|---|---|---|---|",
+        f"## A fixed total: {a['plants']} plants split over 1, 2 and 4 instances",
+        "",
+        "What splitting one fleet over more instances costs.",
+        "",
+        _HEAD,
     ]
-    for n, r in res["clusters"].items():
-        if not n.isdigit():
-            continue
-        s, rt, d, rd = (r["service_cpu_us"], r["router_cpu_us_per_msg"], r["driver_cpu_us"],
-                        r["round_ms"])
-        lines.append(
-            f"| {n} | {', '.join(str(v) for v in r['spread'].values())} | "
-            f"{s['p50']:.0f} (p99 {s['p99']:.0f}) | {r['plant_slots_per_cpu_s']:.0f} | "
-            f"{r['efficiency']:.2f} | {rt['p50']:.1f} (p99 {rt['p99']:.1f}) | "
-            f"{d['p50']:.0f} | {rd['p50']:.1f} | {r['missed']} |")
-    worst = min(r["efficiency"] for n, r in res["clusters"].items() if n.isdigit())
-    idle = res["clusters"]["idle_cpu_us_per_instance_s"]
+    for k, eff in zip(fixed["rows"], fixed["efficiency"], strict=True):
+        lines.append(_row(runs[k], eff))
+    if weak is not None:
+        shared = [k for k in weak["rows"] if k in fixed["rows"]]
+        lines += [
+            "",
+            f"## A fixed share: {a['plants_per_instance']} plants per instance, 1, 2 and 4 "
+            "instances",
+            "",
+            "How a site grows: an instance added with every "
+            f"{a['plants_per_instance']} plants.",
+            "",
+            _HEAD,
+        ]
+        for k, eff in zip(weak["rows"], weak["efficiency"], strict=True):
+            lines.append(_row(runs[k], eff))
+        if shared:
+            lines += ["", "A configuration in both tables ("
+                      + ", ".join(f"{runs[k]['instances']} instances of "
+                                  f"{runs[k]['plants']} plants" for k in shared)
+                      + ") is one cluster, measured once."]
+    keys = list(runs)
     lines += [
         "",
-        f"The issue's goal, efficiency within 10 % of one instance: "
-        f"{'met' if worst >= 0.9 else 'not met'} (lowest {worst:.2f}). Two causes are not "
-        "told apart by this run: an instance steps the slots that one drain of its queue "
-        "closes together (one actor run for their plants, one wake-up of its loop), so "
-        "fewer plants an instance means smaller batches; and on a machine with fewer "
-        f"cores ({os.cpu_count()}) than instances, router and driver, the processes "
-        "take turns on the cores and run cache-cold. "
-        f"An idle instance used {idle:.0f} µs of CPU a second.",
+        "## Where the CPU goes",
+        "",
+        "The same CPU by the instances' rusage (user + system time, /proc/PID/stat, in "
+        "clock ticks), and where the service CPU of a plant-slot goes (medians over the "
+        "windows): the event loop's thread (the slot path, the zenoh callbacks' hand-over) "
+        "and zenoh's own threads; the instances' wake-ups (voluntary context switches, all "
+        "threads) per plant-slot; and the mean number of slots stepped together (one actor "
+        "run for them: `wncs_step_batch_size`). Efficiency by rusage: against the 1-instance "
+        "row of the same table (fixed total / fixed share).",
+        "",
+        "| instances | plants | by rusage (µs) | efficiency by rusage | event loop (µs) | "
+        "zenoh threads (µs) | wake-ups per plant-slot | slots stepped together |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for k in keys:
+        r = runs[k]
+        ro = r["roles_us"]
+        mb = r.get("mean_batch")
+        effs = [f"{t['rusage_efficiency'][t['rows'].index(k)]:.2f}"
+                for t in (fixed, weak) if t is not None and k in t["rows"]]
+        lines.append(f"| {r['instances']} | {r['plants']} | {r['rusage_cpu_us']['p50']:.0f} | "
+                     f"{' / '.join(effs)} | {ro['loop']:.0f} | {ro['zenoh']:.0f} | "
+                     f"{r['wakeups_per_plant_slot']:.2f} | "
+                     f"{'–' if mb is None else f'{mb:.1f}'} |")
+    idle, roles = c["idle_cpu_us_per_instance_s"], c["idle_roles_us_per_instance_s"]
+    # the cost of a plant-slot as a + b / batch, fitted through the clusters: b is what
+    # one batch costs whatever its size (the actor's run, the loop's wake-up)
+    xs = [1.0 / runs[k]["mean_batch"] for k in keys if runs[k].get("mean_batch")]
+    ys = [runs[k]["service_cpu_us"]["p50"] for k in keys if runs[k].get("mean_batch")]
+    fit = ""
+    if len(xs) >= 2 and max(xs) > min(xs):
+        b, a0 = np.polyfit(xs, ys, 1)
+        fit = (f" Fitted through the {len(xs)} clusters, a plant-slot costs {a0:.0f} µs plus "
+               f"{b:.0f} µs a batch shared by the slots stepped together. The driver sends "
+               "every plant's uplink at once, and a drain of an instance's queue holds what "
+               "came while it stepped the drain before: fewer uplinks when it serves fewer "
+               "of the plants, and fewer when its plants' uplinks are spread over a longer "
+               "burst of other instances' (a fixed share of more instances).")
+    goal = ["The issue's goal, efficiency within 10 % of one instance:"]
+    if weak is not None:
+        goal.append(f"with a fixed share of {a['plants_per_instance']} plants per instance, "
+                    f"{_goal(weak, runs)};")
+    goal.append(f"with a fixed total of {a['plants']} plants, {_goal(fixed, runs)}.")
+    lines += [
+        "",
+        " ".join(goal) + fit
+        + f" An idle instance used {idle:.0f} µs of CPU a second ({roles['loop']:.0f} on its "
+        f"event loop's thread, {roles['zenoh']:.0f} on zenoh's threads; "
+        f"{c['idle_wakeups_per_instance_s']:.1f} wake-ups a second). On a machine with "
+        f"fewer cores ({os.cpu_count()}) than instances, router and driver, the processes "
+        "also take turns on the cores.",
         "",
     ]
     return "\n".join(lines)
@@ -194,21 +400,33 @@ def main(argv=None) -> int:
     p.add_argument("--plants", type=int, default=8, help="plants a cluster")
     p.add_argument("--windows", type=int, default=12, help="windows a cluster")
     p.add_argument("--rounds", type=int, default=20, help="rounds a window")
+    p.add_argument("--plants-per-instance", type=int, default=None,
+                   help="also clusters of this many plants per instance (1, 2 and 4 times "
+                   "it over 1, 2 and 4 instances), as their own table")
     p.add_argument("--policy", default="gca", help="the plants' policy")
     p.add_argument("--out", default=None, help="write the report (.md) and .json here")
     a = p.parse_args(argv)
     cmd = "python -m benchmarks.scale_out " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if v is not None)
-    res = {"command": cmd, "args": vars(a),
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                            capture_output=True, text=True).stdout.strip() or None
+    res = {"command": cmd, "args": vars(a), "commit": commit,
            "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+           "loadavg": _loadavg(),
            "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python "
            f"{platform.python_version()}"}
-    res["clusters"] = run(a.plants, a.windows, a.rounds, a.policy)
+    res["clusters"] = run(a.plants, a.windows, a.rounds, a.policy,
+                          per_instance=a.plants_per_instance)
+    res["loadavg_after"] = _loadavg()
     text = report(res)
     print(text)
     if a.out:
         out = Path(a.out)
         out.parent.mkdir(parents=True, exist_ok=True)
+        from benchmarks.scale_capacity import SECTION
+
+        if out.exists() and SECTION in out.read_text():  # benchmarks.scale_capacity's part
+            text = text.rstrip() + "\n\n" + SECTION + out.read_text().split(SECTION, 1)[1]
         out.write_text(text)
         out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
     return 0

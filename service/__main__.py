@@ -34,6 +34,9 @@ def parse_args(argv=None) -> dict:
     p.add_argument("--slot-ms", type=float, help="slot budget of every plant without its own")
     p.add_argument("--batch", action=argparse.BooleanOptionalAction, default=None,
                    help="step HTTP requests that arrive together in one go (default: on)")
+    p.add_argument("--batch-window", type=float, metavar="SHARE",
+                   help="how long an HTTP step may wait to share a batch, as a share of its "
+                   "plant's slot budget (default 0: one event-loop iteration)")
     p.add_argument("--state-dir", type=Path, help="persist controller state here")
     p.add_argument("--state-every", type=int, help="write state every S slots")
     p.add_argument("--token", help="bearer token for mutating endpoints")
@@ -69,7 +72,8 @@ def parse_args(argv=None) -> dict:
     c.add_argument("--url", help="this instance's HTTP address as the others reach it")
     c.add_argument("--standby-for", metavar="INSTANCE[,INSTANCE]", help="stand by for these "
                    "instances' plants: keep their snapshots, take a plant over when its "
-                   "owner's token vanishes")
+                   "owner's token vanishes; with --workers: 'next' (worker i for worker "
+                   "i+1 mod N) or WORKER=WORKER pairs, the first standing by for the second")
     c.add_argument("--workers", type=int, default=1, metavar="N",
                    help="run N instances on this machine under one zenoh router, HTTP on "
                    "--port, --port + 1, ...")
@@ -89,7 +93,7 @@ def parse_args(argv=None) -> dict:
     }.items() if v is not None}
     groups = {
         "model": {"path": a.model},
-        "slot": {"slot_ms": a.slot_ms, "batch": a.batch},
+        "slot": {"slot_ms": a.slot_ms, "batch": a.batch, "batch_window": a.batch_window},
         "state": {"dir": a.state_dir, "every": a.state_every},
         "security": {"token": a.token},
         "zenoh": {"enabled": True if (a.zenoh or a.listen or a.connect) else None,
@@ -138,8 +142,35 @@ def serve(app, settings: Settings) -> None:
 
     # no X-Forwarded-* handling: nothing here reads the client's address, and the
     # middleware would cost every step request its pass over the headers
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                access_log=False, lifespan="on", proxy_headers=False)
+    config = uvicorn.Config(app, host=settings.host, port=settings.port,
+                            log_level=settings.log_level, access_log=False, lifespan="on",
+                            proxy_headers=False)
+    server = _server_once_a_second(uvicorn.Server)(config)
+    try:
+        server.run()
+    except KeyboardInterrupt:
+        pass
+    if not server.started:  # as uvicorn.run ends a failed start
+        sys.exit(3)
+
+
+def _server_once_a_second(base):
+    """uvicorn's server with its housekeeping (the Date header, the exit flag) once a
+    second instead of ten times: each tick woke the loop for about 170 µs of CPU, 1.7 ms a
+    second of an idle instance (benchmarks/scale_out.py's idle figure). A SIGTERM is then
+    acted on within a second."""
+    import asyncio
+
+    class Server(base):
+        async def main_loop(self) -> None:
+            counter = 0
+            should_exit = await self.on_tick(counter)
+            while not should_exit:
+                counter = (counter + 10) % 864000  # its Date header: every 10 counts
+                await asyncio.sleep(1.0)
+                should_exit = await self.on_tick(counter)
+
+    return Server
 
 
 def _serve_granian(app, settings: Settings) -> None:
@@ -203,10 +234,15 @@ def main(argv=None) -> int:
     router = bool(argv) and argv[0] == "router"
     if router:
         argv = argv[1:]
+    workers = _workers(argv)
+    standby = None
+    if workers > 1:  # the workers' standby rule, not this process's setting
+        from .supervisor import take_standby
+
+        argv, standby = take_standby(argv)
     settings = settings_from(argv)
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    workers = _workers(argv)
     if router or workers > 1:
         from . import supervisor
         from .zenoh_security import ZenohSecurityError
@@ -218,8 +254,8 @@ def main(argv=None) -> int:
         try:
             if router:
                 return supervisor.run_router(settings)
-            return supervisor.run_workers(settings, argv, workers)
-        except ZenohSecurityError as e:
+            return supervisor.run_workers(settings, argv, workers, standby)
+        except (ZenohSecurityError, supervisor.StandbyRuleError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
     try:

@@ -38,9 +38,11 @@ import json
 import logging
 import re
 import threading
+from pathlib import Path
 from urllib.parse import parse_qs
 
 from .config import Settings
+from .persistence import atomic_write
 from .schemas import PLANT_ID
 
 log = logging.getLogger("service.cluster")
@@ -50,6 +52,7 @@ INSTANCE_KEY = "wncs/@instance/{instance}"
 STATE_KEY = "wncs/@state/{instance}/{plant}"
 RETIRED = "retired"  # the epoch chunk of the token that says a plant was deleted
 RETIRED_S = 10.0  # how long that token stays (the standbys have long seen it by then)
+STANDBY_DIR = "standby"  # {state.dir}/standby/{owner}/{plant}.json: a standby's snapshots
 CLUSTER_KEYS = (OWNER_KEY, INSTANCE_KEY, STATE_KEY)  # in openapi/asyncapi.yaml, both ways
 _PLANT = re.compile(PLANT_ID)
 
@@ -103,14 +106,35 @@ class Cluster:
         self._tokens: dict[str, tuple[int, object]] = {}  # plant -> (epoch, token)
         self._retired: dict[str, object] = {}  # plant -> its 'retired' token (deleted)
         self.epochs: dict[str, int] = {}  # the epoch of each plant this instance serves
-        self._replicas: dict[str, bytes] = {}  # plant -> latest snapshot (standby), _lock
+        # plant -> the highest epoch this instance has seen of it: in a token, a replicated
+        # snapshot, its own claims and state file (the epoch rule: docs/service.md)
+        self.seen: dict[str, int] = {}
+        self.alive: set[str] = set()  # the instances that answered at start
+        self.mode = settings.zenoh.mode
+        # standby, under _lock: the latest valid snapshot of each plant (parsed), what came
+        # and waits for the replica thread (plant -> (owner, bytes, or None: a delete)),
+        # and the plant that thread is reading now
+        self._replicas: dict[str, dict] = {}
+        self._incoming: dict[str, tuple[str, bytes | None]] = {}
+        self._reading: str | None = None
+        self._cv = threading.Condition(self._lock)
+        self._closing = False
+        self._thread: threading.Thread | None = None
+        self._bad = 0  # refused snapshots of the current run of refusals (logged once)
+        self._disk_failed = 0
+        self._replica_dir = (Path(settings.state.dir) / STANDBY_DIR
+                             if settings.state.dir is not None and self.standby_for else None)
+        self._state_dir = None if settings.state.dir is None else Path(settings.state.dir)
         self._since: dict[str, int] = {}
         self._pubs: dict[str, object] = {}
+        self._heard: dict[str, bool] = {}  # plant -> its state key has a subscriber
+        self._listeners: dict[str, object] = {}  # plant -> the matching listener of _pubs'
         self._decl: list = []
         self._session = None
         self._loop = None
         # called on the event loop with the plant's id (set by the zenoh front)
         self.on_lost = None  # the owner of a plant this instance stands by for went
+        self.on_heard = None  # a standby now hears the state key of a plant served here
         self.on_superseded = None  # another instance serves one of ours at a higher epoch
         # what every instance of one cluster must agree on, compared at start
         self.rule = hashlib.sha256(json.dumps(
@@ -135,6 +159,7 @@ class Cluster:
         self._session = session
         self._loop = loop
         for info in self._infos(INSTANCE_KEY.format(instance="*")):
+            self.alive.add(info["instance"])
             if info["instance"] == self.name:
                 raise ClusterError(f"an instance named {self.name} already answers on the "
                                    f"zenoh network ({info['url']}): give each instance its "
@@ -151,6 +176,13 @@ class Cluster:
         for reply in live.get(owners, timeout=1.0):
             if reply.ok is not None:
                 self._token(str(reply.ok.key_expr), True, notify=False)
+        self._seen_in_files()
+        if self.standby_for:
+            self._load_replicas()
+            self._closing = False
+            self._thread = threading.Thread(target=self._replica_thread,
+                                            name="standby-replicas", daemon=True)
+            self._thread.start()
         self._decl = [
             session.declare_queryable(key, self._on_info),
             live.declare_subscriber(owners, self._on_token, history=True),
@@ -161,13 +193,19 @@ class Cluster:
 
     def stop(self) -> None:
         for d in [*(t for _, t in self._tokens.values()), *self._retired.values(),
-                  *self._pubs.values(), *reversed(self._decl)]:
+                  *self._listeners.values(), *self._pubs.values(), *reversed(self._decl)]:
             try:
                 d.undeclare()
             except Exception:  # already gone with the session
                 pass
         self._tokens, self._pubs, self._decl, self._session = {}, {}, [], None
-        self._retired = {}
+        self._retired, self._listeners, self._heard = {}, {}, {}
+        if self._thread is not None:  # what came is written before the thread ends
+            with self._cv:
+                self._closing = True
+                self._cv.notify_all()
+            self._thread.join(timeout=10)
+            self._thread = None
 
     def claim(self, plant_id: str, epoch: int | None = None) -> None:
         """Declare this instance the owner of ``plant_id`` at ``epoch`` (default: the one
@@ -184,6 +222,7 @@ class Cluster:
                 self.metrics.takeovers.labels(plant_id).inc()
             self.metrics.epoch.labels(plant_id).set(epoch)
         self.epochs[plant_id] = epoch
+        self._see(plant_id, epoch)
         if old is not None and old[0] == epoch:
             return
         key = OWNER_KEY.format(plant=plant_id, instance=self.name, epoch=epoch)
@@ -201,6 +240,10 @@ class Cluster:
         self.epochs.pop(plant_id, None)
         self._since.pop(plant_id, None)
         pub = self._pubs.pop(plant_id, None)
+        self._heard.pop(plant_id, None)
+        listener = self._listeners.pop(plant_id, None)
+        if listener is not None:
+            _undeclare(listener)
         if pub is not None:
             _undeclare(pub)
         if old is not None:
@@ -245,21 +288,104 @@ class Cluster:
             return
         self._since[ctl.id] = 0
         try:
-            snap = self.annotate(ctl.snapshot())
             pub = self._pubs.get(ctl.id)
             if pub is None:
                 pub = self._pubs[ctl.id] = self._session.declare_publisher(
                     STATE_KEY.format(instance=self.name, plant=ctl.id))
-            pub.put(json.dumps(snap).encode())
+                # whether any standby (or other subscriber) hears the key, kept up to date
+                # by zenoh: a snapshot nobody would get is not taken
+                self._listeners[ctl.id] = pub.declare_matching_listener(
+                    lambda st, pid=ctl.id: self._matching(pid, st.matching))
+                self._heard.setdefault(ctl.id, pub.matching_status.matching)
+            if not self._heard.get(ctl.id, True):
+                return
+            pub.put(json.dumps(self.annotate(ctl.snapshot())).encode())
         except Exception:  # a snapshot not sent must not cost the slot's reply
             log.exception("cannot replicate the state of plant %s", ctl.id)
 
+    def _matching(self, plant_id: str, matching: bool) -> None:
+        # zenoh's thread: a subscriber of the plant's state key came (a standby started, or
+        # zenoh learnt of it after the publisher's first snapshot, which it then skipped):
+        # the snapshot goes at once, not S slots later
+        heard, self._heard[plant_id] = self._heard.get(plant_id), matching
+        if matching and not heard:
+            self._notify(self.on_heard, plant_id)
+
     def annotate(self, snap: dict) -> dict:
-        """A snapshot with this instance's epoch of its plant and its name (sharded)."""
+        """A snapshot with this instance's epoch of its plant, its name, and the highest
+        epoch it has seen of the plant (sharded)."""
         if self.sharded:
-            snap["epoch"] = self.epochs.get(snap.get("plant"), 0)
+            plant = snap.get("plant")
+            snap["epoch"] = epoch = self.epochs.get(plant, 0)
             snap["owner"] = self.name
+            snap["seen"] = max(epoch, self.seen.get(plant, 0))
         return snap
+
+    def resume_epoch(self, plant_id: str, epoch: int) -> int:
+        """The epoch at which this instance serves ``plant_id`` that it held at ``epoch``
+        (its state file's, a snapshot's) while nobody else holds it: ``epoch`` itself
+        unless a higher one has been seen, else the highest seen + 1, so that the actuators,
+        which may have heard that epoch, take its commands."""
+        top = self.seen.get(plant_id, 0)
+        return epoch if top <= epoch else top + 1
+
+    def connected(self) -> bool:
+        """Whether this instance still reaches the network: as a client, a router. A
+        client that lost its router sees every other instance's token go at once; that is
+        not a failure of the owners (peers: always true, a lost peer may be the owner)."""
+        if self._session is None:
+            return False
+        if self.mode != "client":
+            return True
+        try:
+            return bool(list(self._session.info.routers_zid()))
+        except Exception:  # the session is closing
+            return False
+
+    def reachable(self) -> bool:
+        """Whether this instance's router still holds its token (blocks, briefly: run it off
+        the event loop). A router that stops undeclares every token it routed before its
+        links close, so a standby sees the owners' tokens go while it still looks
+        connected; asked then, the router no longer answers for this instance's own token.
+        A client's liveliness query for its own token is answered by its session and once
+        more by its router (eclipse-zenoh 1.x, tested in tests/test_failover_gaps.py)."""
+        if not self.connected():
+            return False
+        if self.mode != "client":
+            return True
+        try:
+            replies = self._session.liveliness().get(
+                INSTANCE_KEY.format(instance=self.name), timeout=1.0)
+            return sum(r.ok is not None for r in replies) >= 2
+        except Exception:  # the session is closing
+            return False
+
+    def lives(self, instance: str) -> bool:
+        """Whether ``instance``'s own token is on the network now (blocks up to a second:
+        run it off the event loop)."""
+        if self._session is None:
+            return False
+        try:
+            return any(r.ok is not None for r in self._session.liveliness().get(
+                INSTANCE_KEY.format(instance=instance), timeout=1.0))
+        except Exception:  # the session is closing
+            return False
+
+    def _see(self, plant_id: str, epoch: int) -> None:
+        if epoch > self.seen.get(plant_id, -1):
+            self.seen[plant_id] = epoch
+
+    def _seen_in_files(self) -> None:
+        """The highest epoch the state files of the plants restored here have seen (a
+        file written at a step-down records the epoch that superseded it)."""
+        if self._state_dir is None:
+            return
+        for plant in list(self.epochs):
+            try:
+                snap = json.loads((self._state_dir / f"{plant}.json").read_text())
+                self._see(plant, max(int(snap.get("seen", 0)), self.epochs[plant]))
+            except (OSError, ValueError, TypeError, AttributeError):
+                self._see(plant, self.epochs[plant])
 
     def stamp(self, plant_id: str, body: bytes) -> bytes:
         """A reply (compact JSON, as the controller writes it) with the plant's epoch;
@@ -269,21 +395,169 @@ class Cluster:
         return b'%s,"epoch":%d}' % (body[:-1], self.epochs.get(plant_id, 0))
 
     def replica(self, plant_id: str) -> dict | None:
-        """The latest snapshot of ``plant_id`` this standby has, taken out (or None)."""
-        with self._lock:
-            raw = self._replicas.pop(plant_id, None)
-        if raw is None:
-            return None
-        try:
-            snap = json.loads(raw)
-            return snap if isinstance(snap, dict) and "state" in snap else None
-        except ValueError:
-            log.error("the replicated state of plant %s is not JSON", plant_id)
-            return None
+        """The latest snapshot of ``plant_id`` this standby has, taken out (or None): one
+        that came and waits to be read is read first, so a takeover resumes from the
+        newest; its file goes too (the taker writes its own)."""
+        with self._cv:
+            while self._reading == plant_id:  # the replica thread is reading that plant's
+                self._cv.wait(1.0)
+            job = self._incoming.pop(plant_id, None)
+            if job is not None:
+                self._take_in(plant_id, *job)
+            snap = self._replicas.pop(plant_id, None)
+        if snap is not None:
+            self._unlink(snap.get("owner"), plant_id)
+        return snap
 
     def replicas(self) -> list[str]:
+        """The plants this standby has a snapshot of (read, or come and waiting)."""
         with self._lock:
-            return sorted(self._replicas)
+            return sorted(set(self._replicas) | {p for p, (_, raw) in self._incoming.items()
+                                                 if raw is not None})
+
+    def replica_info(self, plant_id: str) -> tuple[str, int] | None:
+        """(owner, epoch) of the snapshot of ``plant_id`` this standby keeps, or None."""
+        with self._lock:
+            snap = self._replicas.get(plant_id)
+            return None if snap is None else (snap["owner"], snap["epoch"])
+
+    def drop_replica(self, plant_id: str) -> None:
+        with self._lock:
+            snap = self._replicas.pop(plant_id, None)
+            self._incoming.pop(plant_id, None)
+        if snap is not None:
+            self._unlink(snap["owner"], plant_id)
+
+    # -- the standby's snapshots: kept in memory and in {state.dir}/standby/{owner}/
+    @staticmethod
+    def _parse(plant_id: str, owner: str, raw: bytes) -> dict:
+        """The snapshot in ``raw`` from ``owner``'s state key of ``plant_id``; ValueError
+        (saying why) when it is not one."""
+        snap = json.loads(raw)
+        if not isinstance(snap, dict) or not isinstance(snap.get("state"), dict) \
+                or not isinstance(snap.get("config"), dict):
+            raise ValueError("not a plant snapshot")
+        if snap.get("plant") != plant_id or snap.get("owner") != owner:
+            raise ValueError(f"it names plant {snap.get('plant')!r} of {snap.get('owner')!r}")
+        epoch = snap.get("epoch")
+        if type(epoch) is not int or epoch < 0:
+            raise ValueError(f"epoch {epoch!r} is not a count")
+        return snap
+
+    def _take_in(self, plant_id: str, owner: str, raw: bytes | None, snap=None) -> bool:
+        """Keep what came on ``owner``'s state key of ``plant_id`` (under _lock): a delete
+        drops the snapshot; a snapshot that is not one, or older than what this instance
+        knows of the plant (it serves it at that epoch or above, or keeps a newer one), is
+        counted (``wncs_zenoh_dropped_total``: malformed, late) and the one before kept.
+        True when the file is to be written (or removed, a delete)."""
+        if raw is None:
+            self._replicas.pop(plant_id, None)
+            return True
+        try:
+            if snap is None:
+                snap = self._parse(plant_id, owner, raw)
+        except (ValueError, TypeError) as e:
+            self._refuse(plant_id, "malformed", f"the replicated state of plant {plant_id} "
+                         f"from instance {owner} is not a snapshot ({e})")
+            return False
+        epoch, kept = snap["epoch"], self._replicas.get(plant_id)
+        if self.epochs.get(plant_id, -1) >= epoch or (kept is not None and kept["epoch"] > epoch):
+            self._refuse(plant_id, "late", f"the replicated state of plant {plant_id} from "
+                         f"instance {owner} is of epoch {epoch}, older than this instance's")
+            return False
+        if self._bad:
+            log.warning("replicated snapshots taken again, after %d refused", self._bad)
+            self._bad = 0
+        self._replicas[plant_id] = snap
+        self._see(plant_id, epoch)
+        return True
+
+    def _refuse(self, plant_id: str, reason: str, why: str) -> None:
+        if self._bad == 0:
+            log.error("%s: ignored (the snapshots refused after it are counted, not "
+                      "logged)", why)
+        self._bad += 1
+        if self.metrics is not None:
+            self.metrics.zenoh_dropped.labels(
+                plant_id if plant_id in self.epochs else "?", reason).inc()
+
+    def _replica_thread(self) -> None:
+        """Reads what came on the state keys (off zenoh's threads and the event loop) and
+        writes each kept snapshot to the state directory, atomically, as the owner does."""
+        while True:
+            with self._cv:
+                while not self._incoming and not self._closing:
+                    self._cv.wait()
+                if not self._incoming:
+                    return
+                plant_id = next(iter(self._incoming))
+                owner, raw = self._incoming.pop(plant_id)
+                self._reading = plant_id
+            snap, bad = None, None
+            if raw is not None:
+                try:
+                    snap = self._parse(plant_id, owner, raw)
+                except (ValueError, TypeError):
+                    bad = True  # refused (counted and logged) in _take_in
+            with self._cv:
+                newer = plant_id in self._incoming
+                write = not newer and self._take_in(plant_id, owner, raw, None if bad else snap)
+                self._reading = None
+                self._cv.notify_all()
+            if write:
+                self._persist(plant_id, owner, raw)
+
+    def _path(self, owner: str, plant_id: str) -> Path:
+        return self._replica_dir / owner / f"{plant_id}.json"
+
+    def _persist(self, plant_id: str, owner: str, raw: bytes | None) -> None:
+        if self._replica_dir is None:
+            return
+        try:
+            if raw is None:
+                self._path(owner, plant_id).unlink(missing_ok=True)
+            else:
+                self._path(owner, plant_id).parent.mkdir(parents=True, exist_ok=True)
+                atomic_write(self._path(owner, plant_id), raw)
+        except OSError as e:
+            if self.metrics is not None:
+                self.metrics.state_writes.labels("error").inc()
+            if self._disk_failed == 0:
+                log.error("cannot write the replicated state of plant %s to %s: %s (kept "
+                          "in memory; the next snapshot is tried again)", plant_id,
+                          self._replica_dir, e)
+            self._disk_failed += 1
+            return
+        if self._disk_failed:
+            log.warning("replicated state written again to %s, after %d failed",
+                        self._replica_dir, self._disk_failed)
+            self._disk_failed = 0
+
+    def _unlink(self, owner, plant_id: str) -> None:
+        if self._replica_dir is None or not isinstance(owner, str):
+            return
+        try:
+            self._path(owner, plant_id).unlink(missing_ok=True)
+        except OSError as e:
+            log.error("cannot remove the replicated state of plant %s: %s", plant_id, e)
+
+    def _load_replicas(self) -> None:
+        """The snapshots a standby kept in its state directory before it stopped."""
+        if self._replica_dir is None:
+            return
+        for owner in sorted(self.standby_for):
+            for path in sorted((self._replica_dir / owner).glob("*.json")):
+                try:
+                    raw = path.read_bytes()
+                    snap = self._parse(path.stem, owner, raw)
+                except (OSError, ValueError, TypeError) as e:
+                    log.error("skipping the replicated state file %s/%s: %s", owner,
+                              path.name, e)
+                    continue
+                with self._lock:
+                    kept = self._take_in(path.stem, owner, raw, snap)
+                if not kept:  # older than what this instance serves: of no more use
+                    self._unlink(owner, path.stem)
 
     def superseded(self, plant_id: str, epoch: int | None = None) -> str | None:
         """The instance that serves ``plant_id`` over this one's claim at ``epoch``
@@ -303,17 +577,18 @@ class Cluster:
             pass
 
     def _on_replica(self, sample) -> None:
-        # zenoh's thread: the bytes are kept as they came (parsed at a takeover only)
+        # zenoh's thread: the bytes handed to the replica thread as they came
         import zenoh
 
         parts = str(sample.key_expr).split("/")
-        if len(parts) != 4:
+        if len(parts) != 4 or parts[2] not in self.standby_for:
             return
-        with self._lock:
-            if sample.kind == zenoh.SampleKind.DELETE:
+        raw = None if sample.kind == zenoh.SampleKind.DELETE else sample.payload.to_bytes()
+        with self._cv:
+            self._incoming[parts[3]] = (parts[2], raw)
+            if raw is None:
                 self._replicas.pop(parts[3], None)
-            else:
-                self._replicas[parts[3]] = sample.payload.to_bytes()
+            self._cv.notify_all()
 
     def _on_info(self, query) -> None:
         # answered on zenoh's thread: two constant strings, no controller touched
@@ -337,8 +612,10 @@ class Cluster:
             return
         if parts[4] == RETIRED:  # the plant was deleted: nothing to take over
             if put and instance in self.standby_for:
-                with self._lock:
+                with self._cv:
                     self._replicas.pop(plant, None)
+                    self._incoming[plant] = (instance, None)  # its file goes too
+                    self._cv.notify_all()
             return
         try:
             epoch = int(parts[4])
@@ -348,18 +625,23 @@ class Cluster:
             holders = self._held.setdefault(plant, {})
             if put:
                 holders[instance] = epoch
+                self._see(plant, epoch)
             elif holders.get(instance) == epoch:  # not a newer token of the same instance
                 del holders[instance]
             gone = not holders
             if gone:
                 del self._held[plant]
-            standby = gone and not put and instance in self.standby_for \
-                and plant in self._replicas
+            lost = gone and not put and instance in self.standby_for
+            standby = lost and (
+                plant in self._replicas or self._incoming.get(plant, (0, None))[1] is not None)
         if not notify:
             return
+        if lost and not standby:
+            log.warning("the token of plant %s of instance %s went and this standby has no "
+                        "snapshot of it: not taken over", plant, instance)
         if put and plant in self.epochs and self.superseded(plant) is not None:
             self._notify(self.on_superseded, plant)
-        elif standby:
+        elif standby:  # checked there: cut off from the network, it is no owner's failure
             self._notify(self.on_lost, plant)
 
     # ------------------------------------------------------------------ the view

@@ -99,6 +99,14 @@ class SlotSettings(BaseModel):
         True, description="Step the HTTP requests that arrive together in one go (one actor "
         "run a model for all their plants); off: each alone, in arrival order."
     )
+    batch_window: float = Field(
+        0.0, ge=0, le=0.5, description="How long an HTTP step request may wait for others "
+        "to share its batch, as a share of its plant's slot budget (0.05: 500 us of a 10 ms "
+        "slot; 5 ms at most; off by default: docs/results/load-http.md). The batch runs when "
+        "its earliest such wait is over, at once "
+        "when every plant that stepped within its last two budgets has a request in it or "
+        "it holds 16; 0: only the requests of one event-loop iteration are stepped together."
+    )
 
 
 class StateSettings(BaseModel):
@@ -144,6 +152,17 @@ class ClusterSettings(BaseModel):
         default_factory=list, description="Instances whose plants this one stands by for: "
         "it keeps their replicated snapshots and takes a plant over when its owner's token "
         "vanishes (docs/service.md, Scale-out)."
+    )
+    takeover_settle_ms: float = Field(
+        200.0, ge=0, le=60_000, description="A standby waits this long after an owner's "
+        "token went before it checks that it is not cut off itself: a router that stops "
+        "closes its links one after another, so a standby sees the owners' tokens go a few "
+        "milliseconds before its own link."
+    )
+    rejoin_grace_s: float = Field(
+        6.0, ge=0, le=3600, description="A standby that was cut off when an owner's token "
+        "went takes the plant over once it has been back on the network this long and the "
+        "owner has not (zenoh's sessions retry their router at most every 4 s by default)."
     )
 
     @model_validator(mode="after")

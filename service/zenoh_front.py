@@ -62,6 +62,7 @@ from .schemas import (
     parse_step,
     step_of,
 )
+from .supervisor import without_shm
 from .zenoh_frames import DOWNLINK_BINARY, UPLINK_BINARY, FrameError, encode_downlink, uplink_parts
 from .zenoh_security import service_config
 
@@ -152,6 +153,9 @@ class ZenohFront:
         self._loop = None
         self._events = None  # the transport events listener (zenoh_sessions metric)
         self._refused: dict[str, int] = {}  # slots refused in a row, per plant (logged once)
+        self._failures = 0  # messages that failed in a row (a bug: logged once a run)
+        self._checks: set = set()  # the takeovers waiting for their reachability check
+        self._cuts = 0  # this session's links that closed (zenoh's thread counts)
         # sharded (service.cluster): the subscriber and queryable of each plant it owns
         self._cluster = None
         self._own: dict[str, list] = {}
@@ -163,6 +167,7 @@ class ZenohFront:
         # the whole settings (the HTTP token too) for the start check, which may refuse
         conf, warnings = service_config(
             self.svc.settings.model_copy(update={"zenoh": self.settings}))
+        without_shm(conf, self.settings.config)
         for w in warnings:
             log.warning("%s", w)
         # zenoh's own log (refused handshakes, ACL denials) on stdout when RUST_LOG asks
@@ -171,10 +176,7 @@ class ZenohFront:
         s = self.session
         # what the service sees of who connects: sessions that authenticated and passed
         # the handshake (refused peers and what the ACL drops stay inside zenoh)
-        sessions = self.svc.metrics.zenoh_sessions
-        self._events = s.info.declare_transport_events_listener(
-            lambda e: sessions.labels(
-                "opened" if e.kind == zenoh.SampleKind.PUT else "closed").inc())
+        self._events = s.info.declare_transport_events_listener(self._on_transport)
         # One subscriber for all inputs: zenoh runs each subscriber's callback on its
         # own thread, so separate csi / sensor / ack subscribers would lose the order
         # the simulator publishes in (all of slot t−1's packets before slot t's CSI).
@@ -189,13 +191,10 @@ class ZenohFront:
                 self.session = None
                 raise
             self._cluster = cluster
-            cluster.on_lost = self.take_over
+            cluster.on_lost = self._lost
             cluster.on_superseded = self.step_down
-            for plant_id in list(self.svc.plants.plants):
-                if cluster.superseded(plant_id) is not None:
-                    self.step_down(plant_id)  # taken over while this instance was away
-                else:
-                    self.claim(plant_id)
+            cluster.on_heard = self._replicate_now
+            self._resume(cluster)
         else:
             self._decl = [
                 s.declare_subscriber(SUBSCRIBED, self._on_sample,
@@ -209,6 +208,8 @@ class ZenohFront:
 
     async def stop(self):
         self.running = False
+        for check in list(self._checks):  # the takeover checks waiting on the network
+            check.cancel()
         if self._task is not None:
             self._task.cancel()
             try:
@@ -235,6 +236,18 @@ class ZenohFront:
             self.session = None
 
     # ------------------------------------------------------------------ zenoh threads
+    def _on_transport(self, event):
+        opened = event.kind == zenoh.SampleKind.PUT
+        try:
+            router = event.transport.whatami == zenoh.WhatAmI.ROUTER
+        except Exception:  # the event without its transport: count it
+            router = True
+        if router:
+            # a standby's takeover check sees a router link of its go or come back: the
+            # owners' tokens it saw go were then the link's, not the owners'
+            self._cuts += 1
+        self.svc.metrics.zenoh_sessions.labels("opened" if opened else "closed").inc()
+
     def _on_sample(self, sample):
         key = str(sample.key_expr)
         # an uplink's form is its encoding (read here: the sample is not kept)
@@ -317,12 +330,31 @@ class ZenohFront:
                     closing.append(job)
                     waiting.add(job[0])
             except Exception:  # one bad message must not stop the front
-                log.exception("zenoh message on %s failed", key)
+                self._failed(key)
+            else:
+                self._failed_ok()
         if closing:
             try:
                 self._step_closing(closing)
             except Exception:  # as above: the front goes on
-                log.exception("zenoh slot close of %d plants failed", len(closing))
+                self._failed(f"the slot close of {len(closing)} plants")
+
+    def _failed(self, what: str) -> None:
+        """A message that hit a bug: counted (``wncs_zenoh_dropped_total``, reason
+        ``error``); the traceback logged once per run of failures, not once a message."""
+        key = what.split("/")
+        self._drop(key[1] if len(key) > 2 else "?", "error")
+        if self._failures == 0:
+            log.exception("zenoh message on %s failed (the failures that follow are "
+                          "counted, not logged, until a message succeeds)", what)
+        self._failures += 1
+
+    def _failed_ok(self) -> None:
+        if self._failures:
+            if self._failures > 1:
+                log.warning("zenoh messages handled again, after %d failed",
+                            self._failures)
+            self._failures = 0
 
     def _drop(self, plant, reason, n=1):
         label = plant if plant in self.svc.plants else "?"
@@ -484,6 +516,111 @@ class ZenohFront:
         if plant_id in self.svc.plants:
             self._cluster.replicate(self.svc.plants.get(plant_id), now=True)
 
+    def _resume(self, cluster) -> None:
+        """At start, sharded: claim the plants restored from the state directory, and take
+        over those whose snapshot this standby kept while nobody serves them. A plant that
+        another instance holds at a higher epoch is not claimed (it was taken over while
+        this instance was away); one of which a standby's snapshot is newer than the state
+        file (this instance's plant taken over, and its taker gone since) resumes from that
+        snapshot; one nobody holds resumes at the epoch rule's (Cluster.resume_epoch)."""
+        for plant_id in list(self.svc.plants.plants):
+            if cluster.superseded(plant_id) is not None:
+                self.step_down(plant_id)  # taken over while this instance was away
+                continue
+            rep = cluster.replica_info(plant_id)
+            own = cluster.epochs.get(plant_id, 0)
+            if rep is not None and rep[1] > own and cluster.holder(plant_id) is None:
+                log.warning("plant %s: the snapshot of instance %s (epoch %d) is newer than "
+                            "this instance's state file (epoch %d): resumed from it",
+                            plant_id, rep[0], rep[1], own)
+                self.forget(plant_id, retire=False)
+                self.svc.plants.delete(plant_id)
+                self.take_over(plant_id)
+                continue
+            cluster.drop_replica(plant_id)
+            self.claim(plant_id, None if cluster.holder(plant_id) is not None
+                       else cluster.resume_epoch(plant_id, own))
+        for plant_id in cluster.replicas():
+            if plant_id in self.svc.plants or cluster.holder(plant_id) is not None:
+                continue
+            rep = cluster.replica_info(plant_id)
+            if rep is not None and rep[0] in cluster.alive:
+                # its owner answers and does not serve it: deleted, or handed on
+                cluster.drop_replica(plant_id)
+            else:
+                self.take_over(plant_id)  # its owner went while this standby was away
+
+    def _lost(self, plant_id: str) -> None:
+        """The owner's token of a plant this instance stands by for went: taken over once
+        the router is known to still hold this instance's own token and no router link of
+        this instance went or came meanwhile (a router that stops undeclares every token
+        first, and a restarted one knows only the tokens declared again since: neither is
+        an owner's failure)."""
+        task = asyncio.create_task(self._confirm_lost(plant_id, self._cuts))
+        self._checks.add(task)
+        task.add_done_callback(self._checks.discard)
+
+    async def _confirm_lost(self, plant_id: str, cuts: int) -> None:
+        cluster = self._cluster
+        # a router that stops closes its links one after another: the owners' first, this
+        # instance's a few milliseconds later
+        await asyncio.sleep(self.svc.settings.cluster.takeover_settle_ms / 1e3)
+        for _ in range(LOST_PROBES):
+            if cluster is None or plant_id in self.svc.plants or not cluster.connected() \
+                    or self._cuts != cuts:
+                break
+            if await asyncio.to_thread(cluster.reachable):
+                if self._cuts == cuts:
+                    return self.take_over(plant_id)
+                break
+        # the router's answer can miss a probe; a router that stops has closed its links
+        # by now: no link of this instance gone meanwhile and nobody holds the plant, the
+        # owner is gone
+        await asyncio.sleep(LOST_GRACE_S)
+        if cluster is not None and self._cuts == cuts and cluster.connected() \
+                and cluster.holder(plant_id) is None:
+            return self.take_over(plant_id)
+        log.warning("the token of plant %s went while this instance was cut off from the "
+                    "network: taken over only if its owner is not back %.0f s after this "
+                    "instance is", plant_id, self.svc.settings.cluster.rejoin_grace_s)
+        await self._after_rejoin(plant_id)
+
+    async def _after_rejoin(self, plant_id: str) -> None:
+        """A plant whose owner's token went while this standby was cut off: once this
+        instance has been back on the network for ``cluster.rejoin_grace_s`` (the owner's
+        session has reconnected by then if it lives: zenoh retries at most every 4 s) and
+        nobody holds the plant, taken over if the owner's instance token is gone too; an
+        owner that lives and does not serve it deleted it or handed it on (the snapshot
+        goes)."""
+        cluster = self._cluster
+        back_since = None
+        while self.running and cluster is not None and cluster is self._cluster:
+            await asyncio.sleep(REJOIN_POLL_S)
+            if plant_id in self.svc.plants or cluster.holder(plant_id) is not None:
+                return  # its owner, or another instance, serves it again
+            if not cluster.connected():
+                back_since = None
+                continue
+            now = time.monotonic()
+            back_since = now if back_since is None else back_since
+            if now - back_since < self.svc.settings.cluster.rejoin_grace_s:
+                continue
+            if not await asyncio.to_thread(cluster.reachable):
+                back_since = None
+                continue
+            rep = cluster.replica_info(plant_id)
+            if rep is None:
+                return  # no snapshot left to resume from (the plant was deleted)
+            if await asyncio.to_thread(cluster.lives, rep[0]):
+                if cluster.holder(plant_id) is None:
+                    log.warning("plant %s: its owner %s is back and does not serve it: "
+                                "its snapshot is dropped", plant_id, rep[0])
+                    cluster.drop_replica(plant_id)
+                return
+            log.warning("plant %s: its owner %s did not come back with the network: "
+                        "taken over", plant_id, rep[0])
+            return self.take_over(plant_id)
+
     def take_over(self, plant_id: str) -> None:
         """A standby's takeover of ``plant_id``, whose owner's token vanished: the plant
         built from its latest replicated snapshot, at that snapshot's epoch + 1, claimed
@@ -492,12 +629,17 @@ class ZenohFront:
         cluster = self._cluster
         if cluster is None or plant_id in self.svc.plants:
             return
+        holder = cluster.holder(plant_id)
+        if holder is not None or not cluster.connected():
+            log.info("plant %s not taken over: %s", plant_id, "this instance is cut off"
+                     if holder is None else f"instance {holder} serves it")
+            return
         snap = cluster.replica(plant_id)
         if snap is None:
+            log.info("plant %s not taken over: no snapshot of it", plant_id)
             return
-        if cluster.holder(plant_id) is not None:  # somebody else serves it already
-            return
-        epoch = int(snap.get("epoch", 0)) + 1
+        # above every epoch seen of the plant: the actuators may have heard any of them
+        epoch = max(int(snap.get("epoch", 0)), cluster.seen.get(plant_id, 0)) + 1
         try:
             ctl = self.svc.plants.put(plant_id, PlantConfig.model_validate(snap["config"]))
             if snap.get("scenario_hash") != ctl.sc.content_hash():
@@ -517,6 +659,11 @@ class ZenohFront:
         log.warning("took over plant %s from instance %s at slot %s (epoch %d)", plant_id,
                     snap.get("owner"), ctl.slot, epoch)
 
+    def _replicate_now(self, plant_id: str) -> None:
+        """A standby now hears ``plant_id``'s state key: its snapshot goes at once."""
+        if self._cluster is not None and plant_id in self.svc.plants:
+            self._cluster.replicate(self.svc.plants.get(plant_id), now=True)
+
     def step_down(self, plant_id: str) -> None:
         """``plant_id`` is served by another instance at a higher epoch: stop serving it
         (no more commands, the token gone; HTTP answers 307 to the new owner)."""
@@ -528,6 +675,10 @@ class ZenohFront:
             return
         log.warning("plant %s is served by instance %s at a higher epoch: this instance "
                     "(epoch %d) steps down", plant_id, other, cluster.epochs.get(plant_id, 0))
+        if self.svc.store is not None:
+            # its state file records the epoch that superseded it: restarted when nobody
+            # holds the plant, this instance resumes above it (Cluster.resume_epoch)
+            self.svc.store.save(self.svc.plants.get(plant_id))
         self.forget(plant_id, retire=False)
         self.svc.plants.delete(plant_id)
 
@@ -617,6 +768,9 @@ class ZenohFront:
                         encoding=_ENC_JSON)
 
 
+LOST_PROBES = 3  # reachability probes before a standby waits LOST_GRACE_S instead
+LOST_GRACE_S = 0.5
+REJOIN_POLL_S = 0.5  # how often a standby cut off from the network looks again
 _TALLIED = 1024  # plant names counted apart between two drains; the rest count as '?'
 
 

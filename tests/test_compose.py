@@ -64,6 +64,11 @@ def _flag(cmd, name):
     return cmd[cmd.index(name) + 1]
 
 
+def _defaults(text: str) -> str:
+    """``text`` with each ``${VAR:-default}`` of the compose file at its default."""
+    return re.sub(r"\$\{\w+:-([^}]*)\}", r"\1", text)
+
+
 def test_the_topology_and_its_commands(monkeypatch):
     services = _services()
     assert set(services) == {"router", "instance-a", "instance-b", "sim", "prometheus"}
@@ -83,7 +88,7 @@ def test_the_topology_and_its_commands(monkeypatch):
         assert s.cluster.url == f"http://{name}:{s.port}"  # reachable on the network
         assert svc["depends_on"]["router"]["condition"] == "service_healthy"
         (mapping,) = svc["ports"]
-        host, hport, cport = mapping.split(":")
+        host, hport, cport = _defaults(mapping).split(":")
         assert host == "127.0.0.1" and int(cport) == s.port
         host_ports.add(int(hport))
     assert len(host_ports) == 2
@@ -198,3 +203,159 @@ def test_every_copy_source_is_in_the_build_context():
     assert "sim" in sources and "wncs" in sources, sources
     excluded = sorted(s for s in sources if s in ignored)
     assert excluded == [], f"COPY sources excluded by .dockerignore: {excluded}"
+
+
+# ------------------------------------------------------------------ under Docker compose
+LOCAL_BASE = "wncs-local-base:bookworm-py311"  # what scripts/docker-smoke makes offline
+
+
+def _run(args, timeout=600, env=None, check=True):
+    out = subprocess.run(args, capture_output=True, text=True, timeout=timeout, cwd=ROOT,
+                         env=env)
+    if check and out.returncode != 0:
+        raise AssertionError(f"{' '.join(args)}: {out.returncode}\n{out.stderr[-3000:]}")
+    return out
+
+
+def _engine() -> str | None:
+    """Why no Docker engine answers here, or None when one does."""
+    from shutil import which
+
+    if which("docker") is None:
+        return "no docker CLI"
+    try:
+        if _run(["docker", "info"], timeout=60, check=False).returncode != 0:
+            return "no Docker engine answers (docker info)"
+    except subprocess.TimeoutExpired:
+        return "docker info did not answer"
+    return None
+
+
+def _compose() -> list[str]:
+    """The compose CLI: the v2 plugin, else Debian's docker-compose (installed with
+    apt-get when this runs as root and neither is there)."""
+    from shutil import which
+
+    if _run(["docker", "compose", "version"], timeout=60, check=False).returncode == 0:
+        return ["docker", "compose"]
+    if which("docker-compose") is None and os.geteuid() == 0 and which("apt-get"):
+        _run(["apt-get", "install", "-y", "--no-install-recommends", "docker-compose"],
+             timeout=900, env={**os.environ, "DEBIAN_FRONTEND": "noninteractive"})
+    if which("docker-compose") is None:
+        pytest.fail("a Docker engine answers but no compose CLI can be had (docker compose, "
+                    "docker-compose)")
+    return ["docker-compose"]
+
+
+def _has_image(tag: str) -> bool:
+    return _run(["docker", "image", "inspect", tag], timeout=60, check=False).returncode == 0
+
+
+def _base_image() -> str:
+    """python:3.11-slim when present or pullable, else the local bookworm base that
+    scripts/docker-smoke makes (made by it when missing)."""
+    for tag in ("python:3.11-slim", LOCAL_BASE):
+        if _has_image(tag):
+            return tag
+    if _run(["docker", "pull", "python:3.11-slim"], timeout=300, check=False).returncode == 0:
+        return "python:3.11-slim"
+    _run(["bash", "scripts/docker-smoke", "wncs-edge:smoke"], timeout=1500,
+         env={**os.environ, "KEEP_ENGINE": "1"})
+    assert _has_image(LOCAL_BASE), "scripts/docker-smoke made no local base"
+    return LOCAL_BASE
+
+
+def _prometheus_image(base: str, tmp_path) -> str:
+    """prom/prometheus when present or pullable, else an image of Debian's prometheus
+    binary on ``base`` (the package fetched by apt-get, which reaches Debian's mirror)."""
+    tag = "prom/prometheus"
+    if _has_image(tag) or _run(["docker", "pull", tag], timeout=300,
+                               check=False).returncode == 0:
+        return tag
+    tag = "wncs-prometheus:debian"
+    if _has_image(tag):
+        return tag
+    ctx = tmp_path / "prometheus"
+    ctx.mkdir()
+    _run(["apt-get", "download", "prometheus"], timeout=600, env={**os.environ})
+    deb = next(ROOT.glob("prometheus_*.deb"))
+    try:
+        _run(["dpkg-deb", "-x", str(deb), str(ctx / "root")], timeout=120)
+    finally:
+        deb.unlink()
+    (ctx / "Dockerfile").write_text(
+        f"FROM {base}\nCOPY root/usr/bin/prometheus /bin/prometheus\n"
+        "WORKDIR /tmp\nENTRYPOINT [\"/bin/prometheus\"]\n")
+    _run(["docker", "build", "-q", "-t", tag, str(ctx)], timeout=600)
+    return tag
+
+
+@pytest.mark.slow
+def test_the_compose_file_under_docker_compose(tmp_path):
+    """deploy/compose.yaml itself, where a Docker engine answers: the router, both
+    instances, the simulator driving 40 plants and Prometheus up; every plant listed with
+    the owner the rule gives it and stepping; Prometheus scraping both instances; instance a
+    killed, b serves its plants at epoch 1 (a takeover on its /metrics)."""
+    import httpx
+
+    why = _engine()
+    if why is not None:
+        pytest.skip(why)
+    compose = _compose()
+    base = _base_image()
+    ports = {"WNCS_A_PORT": free_port(), "WNCS_B_PORT": free_port(),
+             "WNCS_PROMETHEUS_PORT": free_port()}
+    env = {**os.environ, "BASE_IMAGE": base,
+           "PROMETHEUS_IMAGE": _prometheus_image(base, tmp_path),
+           **{k: str(v) for k, v in ports.items()}}
+    project = f"wncs-compose-test-{os.getpid()}"
+    cmd = [*compose, "-p", project, "-f", str(COMPOSE)]
+    a = f"http://127.0.0.1:{ports['WNCS_A_PORT']}"
+    b = f"http://127.0.0.1:{ports['WNCS_B_PORT']}"
+    prom = f"http://127.0.0.1:{ports['WNCS_PROMETHEUS_PORT']}"
+
+    def get(url):
+        try:
+            r = httpx.get(url, timeout=5)
+            return r.json() if r.status_code == 200 else None
+        except (httpx.HTTPError, ValueError):
+            return None
+
+    def plants(url):
+        body = get(url + "/v1/plants")
+        return {} if body is None else {e["plant"]: e["owner"] for e in body["plants"]
+                                        if e["plant"] != "default"}
+
+    _run([*cmd, "build"], timeout=1500, env=env)
+    try:
+        _run([*cmd, "up", "-d", "--no-build"], timeout=600, env=env)
+        want = {f"plant{i}": owner_by_rule(f"plant{i}", ("a", "b")) for i in range(40)}
+        _wait(lambda: plants(b) == want, 300, "the 40 plants listed with their owners")
+        assert set(want.values()) == {"a", "b"}
+        pa = next(p for p, o in want.items() if o == "a")
+
+        def slot():
+            st = get(f"{a}/v1/plants/{pa}/state")
+            return -1 if st is None or st["slot"] is None else st["slot"]
+
+        first = _wait(lambda: slot() + 1, 120, "the plants' first slot") - 1
+        _wait(lambda: slot() > first, 60, "the plants stepping")
+
+        def scraped():
+            body = get(f"{prom}/api/v1/query?query=up")
+            ups = [] if body is None else body["data"]["result"]
+            return len(ups) == 2 and all(u["value"][1] == "1" for u in ups)
+
+        _wait(scraped, 120, "Prometheus scraping both instances")
+        _run([*cmd, "kill", "-s", "KILL", "instance-a"], timeout=120, env=env)
+        _wait(lambda: plants(b) == dict.fromkeys(want, "b"), 120, "b serving every plant")
+        st = get(f"{b}/v1/plants/{pa}/state")
+        assert st is not None and st["plant"] == pa
+        text = httpx.get(f"{b}/metrics", timeout=5).text
+        assert re.search(rf'^wncs_plant_takeovers_total{{plant="{pa}"}} 1\.0$', text, re.M)
+        assert re.search(rf'^wncs_plant_epoch{{plant="{pa}"}} 1\.0$', text, re.M)
+    finally:
+        logs = _run([*cmd, "logs", "--no-color", "--tail", "50"], timeout=120, env=env,
+                    check=False)
+        (tmp_path / "compose.log").write_text(logs.stdout + logs.stderr)
+        _run([*cmd, "down", "-v", "--remove-orphans"], timeout=300, env=env, check=False)

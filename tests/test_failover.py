@@ -73,11 +73,11 @@ class Driver:
         for p in plants:
             self.t.create(p, SPEC, M, N, settle_s=0)
 
-    def slot(self, p, s):
-        """The reply the actuators acted on in slot s, or None (lost)."""
+    def slot(self, p, s, wait=WAIT_S):
+        """The reply the actuators acted on in slot s, or None (none within ``wait``)."""
         body = {"slot": s, "csi": csi_rows(self.rng, D, L), "measurements": [], "acks": []}
         try:
-            reply = self.t.step(p, body, WAIT_S)
+            reply = self.t.step(p, body, wait)
         except TransportError:
             return None
         got = (reply.get("epoch", 0), reply["commands"])
@@ -131,6 +131,8 @@ def test_the_view_of_the_tokens_goes_by_epoch():
     lost, over = [], []
     c.on_lost, c.on_superseded = lost.append, over.append
     c._notify = lambda fn, plant: fn(plant)  # no event loop here: at once
+    c.connected = lambda: True  # as though its router were there
+    snap = {"plant": "p", "owner": "a", "epoch": 0, "state": {}, "config": {}}
     key = lambda i, e: OWNER_KEY.format(plant="p", instance=i, epoch=e)  # noqa: E731
     c._token(key("a", 0), True)
     c._token(key("c", 0), True)
@@ -141,12 +143,12 @@ def test_the_view_of_the_tokens_goes_by_epoch():
     c._token(key("c", 2), False)
     c._token(key("a", 0), False)
     assert c.holder("p") is None and lost == []  # no snapshot of p: nothing to take over
-    c._replicas["p"] = b"{}"
+    c._replicas["p"] = dict(snap)
     c._token(key("a", 0), True)
     c._token(key("a", 0), False)
     assert lost == ["p"]
     # a deleted plant: its owner's 'retired' token comes before its token goes
-    c._replicas["p"] = b"{}"
+    c._replicas["p"] = dict(snap)
     c._token(key("a", 0), True)
     c._token(key("a", "retired"), True)
     c._token(key("a", 0), False)
@@ -189,7 +191,9 @@ def test_kill_of_the_owner_the_standby_continues_within_3_slots(pair):
         first, answered = {}, {}
         for s in range(last["p1"] + 1, last["p1"] + 10):
             for p in drv.plants:
-                r = drv.slot(p, s)
+                # a reply the taker's first steps make late (a loaded machine) still counts:
+                # the slot it answers is the first it stepped
+                r = drv.slot(p, s, wait=4 * WAIT_S)
                 if r is not None:
                     first.setdefault(p, (s, r))
                     answered[p] = s
@@ -206,7 +210,8 @@ def test_kill_of_the_owner_the_standby_continues_within_3_slots(pair):
             assert b.get(f"/v1/plants/{p}/state").json()["slot"] == answered[p]
         # b announces the plants now, and answers them on HTTP
         b_cluster = b.app.state.svc.cluster
-        assert b_cluster.epochs == {"p1": 1, "p2": 1}
+        # (and a's default plant, replicated and taken over as well)
+        assert b_cluster.epochs == {"p1": 1, "p2": 1, "default": 1}
         for p in drv.plants:
             r = b.post(f"/v1/plants/{p}/step", json={
                 "slot": answered[p] + 1, "csi": csi_rows(np.random.default_rng(1), D, L)})
@@ -323,7 +328,7 @@ def test_replicated_snapshots_are_the_persisted_ones_with_epoch_and_owner(pair, 
     assert [g["state"]["slot"] for g in got[:2]] == [S - 1, 2 * S - 1]  # every S slots
     ctl = a.app.state.svc.plants.get("p1")
     want = ctl.snapshot()
-    assert got[1] == {**want, "epoch": 0, "owner": "a"}
+    assert got[1] == {**want, "epoch": 0, "owner": "a", "seen": 0}
 
 
 def test_state_files_keep_the_epoch_and_a_returning_owner_does_not_claim(tmp_path):

@@ -493,3 +493,18 @@ def test_workers_behind_an_authenticating_router(tmp_path):
         _stop([sup])
         log.close()
     assert sup.returncode == 0, (tmp_path / "log").read_text()[-3000:]
+
+
+def test_zenoh_shared_memory_is_off_unless_the_config_file_names_it(tmp_path):
+    from service.supervisor import without_shm
+
+    conf = zenoh.Config()
+    without_shm(conf)
+    assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
+    conf, _ = router_config(Settings(zenoh={"listen": ["tcp/127.0.0.1:7999"]}))
+    assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
+    own = tmp_path / "z.json5"
+    own.write_text('{ transport: { shared_memory: { enabled: true } } }')
+    conf = zenoh.Config.from_file(str(own))
+    without_shm(conf, own)
+    assert json.loads(conf.get_json("transport/shared_memory/enabled")) is True

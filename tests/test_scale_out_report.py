@@ -1,0 +1,58 @@
+"""benchmarks.scale_out's tables without running a cluster: which clusters a run measures
+(a configuration of both tables once), each table's efficiency against its own
+1-instance cluster, and what the page says of the 10 % goal."""
+
+from __future__ import annotations
+
+import pytest
+
+from benchmarks.scale_out import _configs, _key, efficiency, report
+
+
+def test_the_clusters_of_both_tables_each_once():
+    assert _configs(32, None) == [(1, 32), (2, 32), (4, 32)]
+    assert _configs(32, 16) == [(1, 32), (2, 32), (4, 32), (1, 16), (4, 64)]
+    assert _configs(8, 3) == [(1, 8), (2, 8), (4, 8), (1, 3), (2, 6), (4, 12)]
+
+
+def _run(n, plants, cpu, ru=None):
+    st = {"p50": cpu, "p99": cpu}
+    return {"instances": n, "plants": plants, "service_cpu_us": st,
+            "router_cpu_us_per_msg": st, "driver_cpu_us": st, "round_ms": st,
+            "plant_slots_per_cpu_s": 1e6 / cpu, "rusage_cpu_us": {"p50": ru or cpu},
+            "missed": 0, "spread": {f"i{i}": plants // n for i in range(n)},
+            "roles_us": {"loop": cpu, "zenoh": 0.0, "other": 0.0},
+            "wakeups_per_plant_slot": 1.0, "mean_batch": plants / n}
+
+
+@pytest.fixture
+def res():
+    runs = {_key(n, p): _run(n, p, cpu) for n, p, cpu in
+            [(1, 32, 500.0), (2, 32, 550.0), (4, 32, 800.0), (1, 16, 600.0), (4, 64, 640.0)]}
+    tables = {"fixed_total": efficiency(runs, ["1x32", "2x32", "4x32"]),
+              "fixed_per_instance": efficiency(runs, ["1x16", "2x32", "4x64"])}
+    clusters = {"runs": runs, "tables": tables, "idle_cpu_us_per_instance_s": 1.0,
+                "idle_roles_us_per_instance_s": {"loop": 1.0, "zenoh": 0.0, "other": 0.0},
+                "idle_wakeups_per_instance_s": 1.0}
+    return {"command": "python -m benchmarks.scale_out", "machine": "m", "when": "w",
+            "commit": "c", "loadavg": "1.0", "loadavg_after": "2.0", "clusters": clusters,
+            "args": {"plants": 32, "plants_per_instance": 16, "windows": 2, "rounds": 2,
+                     "policy": "gca"}}
+
+
+def test_each_table_against_its_own_one_instance_cluster(res):
+    t = res["clusters"]["tables"]
+    assert t["fixed_total"]["efficiency"] == pytest.approx([1.0, 500 / 550, 500 / 800])
+    # the same 2-instance cluster, against the other table's 1-instance cluster
+    assert t["fixed_per_instance"]["efficiency"] == pytest.approx([1.0, 600 / 550, 600 / 640])
+
+
+def test_the_page_says_which_table_meets_the_goal(res):
+    text = report(res)
+    assert "## A fixed total: 32 plants" in text and "## A fixed share: 16 plants" in text
+    assert ("with a fixed share of 16 plants per instance, met with 2 instances (1.09), "
+            "met with 4 instances (0.94)") in text
+    assert ("with a fixed total of 32 plants, met with 2 instances (0.91), not met with 4 "
+            "instances (0.62)") in text
+    assert "(2 instances of 32 plants) is one cluster, measured once" in text
+    assert "load average before the run 1.0, after it 2.0" in text
