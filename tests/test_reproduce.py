@@ -220,3 +220,15 @@ def test_paired_difference_known_answer_and_a_single_episode():
     assert math.isnan(paired([2.0], [1.0])["diff_se"])
     with pytest.raises(ValueError, match="same episodes"):
         paired([1.0, 2.0], [1.0])
+
+
+def test_table3_shows_the_rollout_reference_rows(tmp_path):
+    assert render.rollout_lines(tmp_path) == []
+    row = {"config": {"base": "voi+sa_lqr"}, "episodes": 300, "command": "python -m sim.rollout",
+           "base": {"J": 99.5, "J_se": 13.4}, "rollout": {"J": 84.0, "J_se": 9.0},
+           "paired": {"diff": -15.5, "diff_se": 5.0, "ratio": 0.844}, "decision_ms": 29.5}
+    (tmp_path / "rollout-L5-N5-M5.json").write_text(json.dumps(row))
+    lines = render.rollout_lines(tmp_path)
+    body = [x for x in lines if x.startswith("| L5-N5-M5 |")]
+    assert len(body) == 1 and "-15.50 ± 5.00" in body[0] and "| 0.844 |" in body[0]
+    assert "| 300 |" in body[0] and "30 ms" in body[0]

@@ -377,6 +377,7 @@ def test_alt_prior_and_turns_control_start_at_alt_aoi_and_export(tmp_path):
                                atol=1e-4 * np.abs(a_ctrl.numpy()).max())
 
 
+@pytest.mark.slow
 def test_auto_teacher_is_the_better_heuristic_on_held_out_train_episodes(tmp_path):
     from training.train import TEACHERS, choose_teacher
 
@@ -545,3 +546,21 @@ def test_the_builder_gives_each_algorithm_its_base_gain_and_control_output():
         m = np.array(m)
         Fm = np.linalg.solve(G[np.ix_(m, m)], H[m])
         assert np.all(np.abs(Fm - g.F[m]) * 1.5 <= g.g_scale[m] + 1e-12)
+
+
+def test_distil_targets_push_only_where_the_expert_disagrees():
+    from training.distil import PUSH, expert_targets
+
+    M, L = 2, 2
+    a = np.full((1, 4, L), 0.3)
+    D_s = np.zeros((1, 4, L), dtype=bool)
+    D_e = np.zeros((1, 4, L), dtype=bool)
+    D_s[0, 0, 0] = D_e[0, 0, 1] = True  # device 0 in both (another channel: agreed)
+    D_s[0, 1, 1] = True  # sensor 1: the actor's, not the expert's
+    D_e[0, 3, 0] = True  # actuator 1: the expert's, not the actor's
+    tgt, mask = expert_targets(a, D_s, D_e, M)
+    np.testing.assert_allclose(tgt[0, 0], a[0, 0])
+    np.testing.assert_allclose(tgt[0, 1], a[0, 1] / PUSH)
+    np.testing.assert_allclose(tgt[0, 2], a[0, 2])
+    np.testing.assert_allclose(tgt[0, 3], np.minimum(a[0, 3] * PUSH, 1.0))
+    assert mask.tolist() == [[False, True]]

@@ -19,7 +19,7 @@ from dataclasses import MISSING, asdict, dataclass, fields
 
 ALGOS = ("gca", "td3_ctrl", "td3_prio", "single_td3")
 KNOWLEDGE = ("success", "gain", "log-gain", "none")
-CONTROL_OUTPUTS = ("linear", "tanh", "residual", "gain", "subset", "fixed", "turns")
+CONTROL_OUTPUTS = ("linear", "tanh", "residual", "gain", "subset", "fixed", "turns", "follow")
 MAPPINGS = ("round", "thresh", "prio")
 CONTROLLERS = ("td3", "lqr", "modified_lqr")
 TEACHERS = ("sa_aoi", "voi", "alt_aoi")  # each + sa_lqr; --teacher may also be auto
@@ -94,7 +94,9 @@ class TrainConfig:
     loss-aware LQR) | subset: soft schedule-aware LQR over the actuators the branch predicts
     will be scheduled (trained to predict the matching) plus a gain residual; fixed: −F x̂,
     no control branch (only the scheduling is learned); turns: schedule-aware LQR over the
-    actuators the alt_aoi prior schedules (computed in the graph) plus a gain residual.
+    actuators the alt_aoi prior schedules (computed in the graph) plus a gain residual;
+    follow: the same over the actuators the scheduling branch marks (a_com > ½ on a usable
+    channel), the set its own matching schedules (gca; training.distil).
     ``gain`` with ``com_prior`` and the alt_aoi teacher becomes ``turns``."""
     kappa_feature: bool = True
     """Add κ̂ = 1 − ε(γ) of every pair (computed in the graph from the CSI) to the actor's

@@ -47,7 +47,7 @@ from wncs.channel import success_probability
 from wncs.modelmeta import ModelMismatchError, check_model_metadata
 from wncs.policies import TURN_PRIORITY
 
-from .policies import X_CLAMP, jacobi_scaled
+from .policies import BINARY_MASKS, X_CLAMP, jacobi_scaled
 
 OPSET = 17
 IR_VERSION = 9
@@ -595,11 +595,22 @@ class ActorGraph:
                   g.ints([1]))
         return g.op("Cast", sl, to=TensorProto.FLOAT, out=MASK)
 
+    def follow_mask(self) -> str:
+        """max_l a_com ⊙ (κ̂ > ½) > ½ over the actuators, float (B, N): the actuators the
+        scheduling branch marks (policies.Actor.follow_mask)."""
+        g, M, D, L = self.g, self.M, self.D, self.L
+        a = g.op("Slice", g.op("Reshape", self.a_flat, g.ints([-1, D, L])), g.ints([M]),
+                 g.ints([D]), g.ints([1]))
+        usable = g.op("Greater", g.op("Slice", "csi", g.ints([M]), g.ints([D]), g.ints([1])),
+                      g.const(half_gain(self.actor.features)))
+        amax = g.op("ReduceMax", g.op("Where", usable, a, g.const(0.0)), axes=[2], keepdims=0)
+        return g.op("Cast", g.op("Greater", amax, g.const(0.5)), to=TensorProto.FLOAT, out=MASK)
+
     def a_ctrl(self) -> None:
         a, g, N, K = self.actor, self.g, self.N, self.K
         co = a.control_output
         F = self.buf("F")
-        dead = (not a.shared and co in ("gain", "turns", "residual")
+        dead = (not a.shared and co in ("gain", "residual") + BINARY_MASKS
                 and self.is_dead("ctrl_branch"))
         if dead:
             self.dead.append("ctrl_branch")
@@ -632,10 +643,11 @@ class ActorGraph:
                 W = np.vstack([-F.T, -self.gain_matrix()])
                 r = self.residual_terms(self.ctrl_h())
                 g.op("MatMul", g.op("Concat", "x_hat", r, axis=1), g.const(W), out=out)
-        elif co in ("subset", "turns"):  # −z − g ⊙ tanh(h) x̂, z the masked solve
-            binary = co == "turns"
+        elif co in ("subset",) + BINARY_MASKS:  # −z − g ⊙ tanh(h) x̂, z the masked solve
+            binary = co in BINARY_MASKS
             if binary:
-                p, hg = self.turn_mask(), None if dead else self.ctrl_h()
+                p = self.turn_mask() if co == "turns" else self.follow_mask()
+                hg = None if dead else self.ctrl_h()
             else:
                 hp, hg = self.ctrl_h(self.split_heads)
                 p = g.op("Sigmoid", hp)
@@ -743,7 +755,7 @@ def check_against_actor(model: onnx.ModelProto, actor, feeds: dict | None = None
     past the tolerances (a_com absolute, a_ctrl relative to each state's largest command,
     floor 10⁻⁶; the ``turns`` mask exactly)."""
     feeds = probe_states(actor) if feeds is None else feeds
-    turns = actor.control_output == "turns"
+    turns = actor.control_output in BINARY_MASKS
     sess = _session(with_outputs(model, [MASK]) if turns else model)
     names = ["a_com", "a_ctrl"] + ([MASK] if turns else [])
     use = {i.name for i in sess.get_inputs()}
@@ -754,7 +766,7 @@ def check_against_actor(model: onnx.ModelProto, actor, feeds: dict | None = None
         a_com, a_ctrl = actor(**t)
         ref = {"a_com": a_com.numpy(), "a_ctrl": a_ctrl.numpy()}
         if turns:
-            ref[MASK] = actor.turn_mask(t["csi"], t["aoi"]).numpy()
+            ref[MASK] = actor.control_mask(a_com, t["csi"], t.get("aoi")).numpy()
     d_com = float(np.abs(got["a_com"] - ref["a_com"]).max())
     scale = np.maximum(np.abs(ref["a_ctrl"]).max(axis=1, keepdims=True), 1e-6)
     d_ctrl = float((np.abs(got["a_ctrl"] - ref["a_ctrl"]) / scale).max())

@@ -22,6 +22,7 @@ from torch import nn
 from wncs.policies import TURN_PRIORITY
 
 LN10 = math.log(10.0)
+BINARY_MASKS = ("turns", "follow")  # control outputs that solve over a binary actuator mask
 X_CLAMP = 1e6  # the analytic critic baseline is evaluated on x̂ clamped here (float32 range)
 
 
@@ -133,7 +134,10 @@ class Actor(nn.Module):
         schedules, which the graph computes exactly from the AoI and κ̂ (owed a
         command and a channel with κ̂ > 0.5), plus the gain residual of ``gain``; the
         mask is binary, so the solve runs on the Jacobi-scaled system
-        (:func:`jacobi_scaled`), which needs fewer steps.
+        (:func:`jacobi_scaled`), which needs fewer steps;
+        ``follow`` the same solve over the actuators the scheduling branch marks: a_com
+        above ½ on a channel with κ̂ > ½ (:meth:`follow_mask`), so the commands follow
+        the actor's own matching wherever it departs from a teacher's turns.
     cascade : bool
         The control branch sees [features, a_com] (gradient flows into the scheduling branch).
     shared : bool
@@ -176,6 +180,10 @@ class Actor(nn.Module):
         if control_output == "turns" and (not use_aoi or radio is None or subset is None):
             raise ValueError("control_output 'turns' needs the aoi input, the κ̂ feature "
                              "(radio) and subset=(Gs, H)")
+        if control_output == "follow" and (radio is None or subset is None or com is None
+                                           or len(com) != 2 or shared):
+            raise ValueError("control_output 'follow' needs the gca scheduling branch "
+                             "(M+N, L), the κ̂ feature (radio) and subset=(Gs, H)")
         self.com_prior = com_prior
         # the cascade also passes a_com ⊙ κ̂ (the matching weights) when κ̂ is a feature
         self.cascade_kappa = bool(self.cascade and radio is not None and len(self.com) == 2)
@@ -194,13 +202,14 @@ class Actor(nn.Module):
         # constants of the graph's solve, fixed by Gs here (a state_dict carries the same Gs);
         # I as a buffer is a graph constant, torch.eye(n) in forward an EyeLike at run time
         self.register_buffer("eye_n", torch.eye(N), persistent=False)
-        # ``turns`` solves the Jacobi-scaled system (:func:`jacobi_scaled`), ``subset`` Gs's own
+        # a binary mask (``turns``, ``follow``) solves the Jacobi-scaled system
+        # (:func:`jacobi_scaled`), ``subset`` Gs's own
+        binary = control_output in BINARY_MASKS
         self.solve_c, self.solve_iters = (
-            solve_plan(jacobi_scaled(subset[0])[0] if control_output == "turns" else subset[0],
-                       binary=control_output == "turns")
-            if control_output in ("subset", "turns") else (0.0, 0))
+            solve_plan(jacobi_scaled(subset[0])[0] if binary else subset[0], binary=binary)
+            if control_output in ("subset",) + BINARY_MASKS else (0.0, 0))
         self.sched_logits = None  # last predicted schedule logits (subset), for the aux loss
-        n_ctrl = {"gain": N * K, "turns": N * K, "fixed": 0,
+        n_ctrl = {"gain": N * K, "turns": N * K, "follow": N * K, "fixed": 0,
                   "subset": N + N * K}.get(control_output, N)
         self.n_ctrl = n_ctrl
         fd = self.features.dim
@@ -220,7 +229,7 @@ class Actor(nn.Module):
         if self.com_prior:  # the scheduling branch starts as a zero correction of the prior
             nn.init.zeros_(self.com_branch[-1].weight)
             nn.init.zeros_(self.com_branch[-1].bias)
-        if last is not None and control_output in ("gain", "residual", "turns"):
+        if last is not None and control_output in ("gain", "residual") + BINARY_MASKS:
             # start exactly at the base gain
             nn.init.zeros_(last.weight)
             nn.init.zeros_(last.bias)
@@ -256,8 +265,23 @@ class Actor(nn.Module):
             a_com = x_hat.new_zeros((B, self.M + self.N, self.L))
         else:
             a_com = torch.sigmoid(logits).reshape((B,) + self.com)
-        mask = self.turn_mask(csi, aoi) if self.control_output == "turns" else None
-        return a_com, self._control(h, x_hat, mask)
+        return a_com, self._control(h, x_hat, self.control_mask(a_com, csi, aoi))
+
+    def control_mask(self, a_com, csi, aoi=None):
+        """The binary actuator mask of ``turns`` or ``follow`` (B, N), else None."""
+        if self.control_output == "turns":
+            return self.turn_mask(csi, aoi)
+        if self.control_output == "follow":
+            return self.follow_mask(a_com, csi)
+        return None
+
+    def follow_mask(self, a_com, csi):
+        """The actuators the scheduling branch marks: a_com > ½ on some channel with
+        κ̂ > ½ — float (B, N), without gradient (the matching is not differentiable)."""
+        M = self.M
+        usable = self.features.kappa_hat(csi)[:, M:] > 0.5
+        a = torch.where(usable, a_com[:, M:].detach(), torch.zeros_like(a_com[:, M:]))
+        return (torch.amax(a, dim=2) > 0.5).float()
 
     def turn_mask(self, csi, aoi):
         """The actuators alt_aoi schedules: owed a command (AoI > 0) and a channel with
@@ -297,7 +321,7 @@ class Actor(nn.Module):
         if co == "gain":
             Fs = self.F + self.g_scale * torch.tanh(h.reshape(-1, self.N, self.K))
             return -torch.einsum("bnk,bk->bn", Fs, x_hat)
-        if co in ("subset", "turns"):  # sa_lqr over a (predicted) set, plus a gain residual
+        if co in ("subset",) + BINARY_MASKS:  # sa_lqr over a (predicted) set + a gain residual
             N, K = self.N, self.K
             if co == "subset":
                 self.sched_logits = h[:, :N]

@@ -60,7 +60,7 @@ from .export import (
     git_commit,
     with_outputs,
 )
-from .policies import Actor
+from .policies import BINARY_MASKS, Actor
 
 
 class ReexportError(ValueError):
@@ -304,7 +304,7 @@ def reexport(path, out, episodes: int = 16, rtol: float = 1e-4, kappa: str = "er
     path, out = Path(path), Path(out)
     model = onnx.load(str(path))
     actor, sc, meta, rebuilt = rebuild(model, path.name)
-    turns = actor.control_output == "turns"
+    turns = actor.control_output in BINARY_MASKS
     names = ["a_com", "a_ctrl"] + ([MASK] if turns else [])
     feeds = verification_states(path, sc, episodes)
     old = _run(_session(with_mask_output(model) if turns else model), feeds, names)
@@ -313,10 +313,11 @@ def reexport(path, out, episodes: int = 16, rtol: float = 1e-4, kappa: str = "er
         a_com, a_ctrl = actor(**{k: v for k, v in t.items() if k != "aoi" or actor.use_aoi})
         torch_out = {"a_com": a_com.numpy(), "a_ctrl": a_ctrl.numpy()}
         if turns:
-            torch_out[MASK] = actor.turn_mask(t["csi"], t["aoi"]).numpy()
+            torch_out[MASK] = actor.control_mask(a_com, t["csi"], t.get("aoi")).numpy()
     checks = {"torch": compare(old, torch_out, rtol, "the rebuilt actor")}
     steps = f"newton_schulz:{actor.solve_iters}" if solver == "newton_schulz" else solver
-    solved = {"subset": steps, "turns": f"{steps}:jacobi"}.get(actor.control_output, "none")
+    solved = {"subset": steps, "turns": f"{steps}:jacobi",
+              "follow": f"{steps}:jacobi"}.get(actor.control_output, "none")
     extra = {"reexported_from_sha256": sha256(path), "reexport_git_commit": git_commit(),
              "solver": solved}
     tmp = out.with_name(out.name + ".part")

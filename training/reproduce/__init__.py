@@ -87,6 +87,9 @@ def reproduce(table: int, scales, jobs: int, train: bool, only: set | None, runs
                 put(s, r, e)
                 continue
         queue.append(runner.Job(s, r, out))
+    # the Markdown follows the stored results even when every row was kept (it also shows
+    # files beside the table JSON: the rollout reference rows)
+    store.table_path(table, ".md").write_text(_markdown(table, store.load_table(table)))
     order = list(scales) if table == 3 else list(SCALES)
     queue.sort(key=lambda j: (j.row.name not in TRAIN_ORDER, order.index(j.scenario)))
     if queue and not train:

@@ -150,8 +150,40 @@ def render_table3(store: dict) -> str:
     lines += ["", "## Goals", ""]
     for s in SCALES:
         lines += goal_lines(s, store.get(s, {}), rows)
-    lines += ["", *_diverged_notes(store, rows)]
+    lines += ["", *_diverged_notes(store, rows), *rollout_lines()]
     return "\n".join(lines) + "\n"
+
+
+def rollout_lines(results=None) -> list[str]:
+    """The reference rows of the rollout expert (``docs/results/rollout-<scale>.json``, made
+    by ``python -m sim.rollout``): an offline policy, not a controller."""
+    import json
+
+    from sim.paths import RESULTS
+
+    found = []
+    for s in SCALES:
+        path = (results or RESULTS) / f"rollout-{s}.json"
+        if path.exists():
+            found.append((s, json.loads(path.read_text())))
+    if not found:
+        return []
+    out = ["## Reference: policy improvement by rollout (offline, not a controller)", "",
+           "Rollout over the base heuristic with the scenario's true channel chains "
+           "(`sim/rollout.py`, docs/training.md): it does not fit in a slot and a deployed "
+           "controller does not know the chains, so it is no row of the paper's table. J per "
+           "slot on the EVAL episodes 0 … E − 1, seed 0, paired with its base on the same "
+           "episodes; decision time is CPU time of one thread per plant-slot.", "",
+           "| scale | base | E | base J | rollout J | paired (rollout − base) | ratio | "
+           "decision | command |", "|---|---|---:|---:|---:|---:|---:|---:|---|"]
+    for s, r in found:
+        p = r["paired"]
+        out.append(f"| {s} | `{r['config']['base']}` | {r['episodes']} | "
+                   f"{_num(r['base']['J'], r['base']['J_se'])} | "
+                   f"{_num(r['rollout']['J'], r['rollout']['J_se'])} | {p['diff']:+.2f} ± "
+                   f"{p['diff_se']:.2f} | {p['ratio']:.3f} | {r['decision_ms']:.0f} ms | "
+                   f"`{r['command']}` |")
+    return out + [""]
 
 
 def _diverged_notes(store: dict, rows: list[Row]) -> list[str]:

@@ -1,0 +1,148 @@
+"""training.distil's targets and fit, and the ``follow`` control output it trains."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("onnxruntime")
+
+from sim.calibrate import load_loss_rates  # noqa: E402
+from sim.paths import scenario_path  # noqa: E402
+from training import embedding  # noqa: E402
+from training.algos import obs_tensors  # noqa: E402
+from training.distil import (  # noqa: E402
+    com_logits,
+    confident_labels,
+    fit,
+    pair_targets,
+    with_control,
+)
+from training.policies import Actor  # noqa: E402
+from wncs.lqr import SubsetGain, modified_lqr  # noqa: E402
+from wncs.policies import Observation  # noqa: E402
+from wncs.scenario import load  # noqa: E402
+
+SC = load(scenario_path("L5-N5-M5"))
+HID = (32, 32)
+
+
+def states(n, seed=0):
+    rng = np.random.default_rng(seed)
+    G = rng.standard_normal((n, SC.K, SC.K))
+    aoi = rng.integers(0, 12, size=(n, SC.D))
+    aoi[:, SC.M:] = rng.integers(0, 2, size=(n, SC.N))
+    return Observation(t=np.zeros(n, dtype=np.int64), x_hat=3.0 * rng.standard_normal((n, SC.K)),
+                       P=G @ np.swapaxes(G, 1, 2) + np.eye(SC.K),
+                       u_prev=rng.standard_normal((n, SC.N)),
+                       csi=np.asarray(SC.gains)[rng.integers(0, SC.H, size=(n, SC.D, SC.L))],
+                       aoi=aoi)
+
+
+def actor(control, seed=0):
+    torch.manual_seed(seed)
+    sol = modified_lqr(SC.A, SC.B, SC.Q, SC.R, SC.beta, load_loss_rates(SC)["sa_aoi"])
+    gain = SubsetGain(SC.A, SC.B, SC.R, sol.S, SC.beta)
+    radio = (10.0 ** ((SC.p_max_dbm - SC.noise_dbm) / 10.0), SC.rate, SC.blocklength)
+    return Actor(SC.K, SC.M, SC.N, SC.L, com=(SC.D, SC.L), control_output=control,
+                 hidden=HID, use_aoi=True, radio=radio, com_prior="alt",
+                 subset=(gain.G, gain.H), g_scale=np.ones((SC.N, SC.K))), gain
+
+
+def test_pair_targets_known_answer():
+    kap = np.array([[[0.9, 0.2], [0.7, 0.6], [0.1, 0.3]]])
+    D_e = np.zeros((1, 3, 2), dtype=bool)
+    D_e[0, 0, 0] = D_e[0, 2, 1] = True  # device 2 on a channel it cannot use: still scheduled
+    tgt, w = pair_targets(D_e, kap)
+    assert tgt.tolist() == [[[1, 0], [0, 0], [0, 0]]]
+    assert w.tolist() == [[[1, 0], [1, 1], [0, 0]]]
+
+
+def test_confident_labels_keep_the_expert_only_past_min_z_standard_errors():
+    M, N, L = 1, 2, 2
+    expert = np.zeros((3, M + N, L), dtype=bool)
+    base = np.zeros_like(expert)
+    expert[:, 1, 0] = True  # the expert schedules actuator 0 ...
+    base[:, 2, 1] = True  # ... where the base schedules actuator 1
+    data = {"expert": expert, "base": base, "mask": np.zeros((3, N), dtype=bool),
+            "gain": np.array([5.0, 1.0, 0.0]), "gain_se": np.array([1.0, 1.0, 0.0])}
+    D, act = confident_labels(data, 2.0)
+    assert (D[0] == expert[0]).all() and (D[1] == base[1]).all()
+    assert (D[2] == expert[2]).all()  # 0 ≥ 2·0: the expert kept the base (no change)
+    assert act.tolist() == [[True, False], [False, True], [True, False]]
+
+
+def test_follow_commands_sa_lqr_over_the_marked_actuators_and_exports(tmp_path):
+    """With a trained-looking scheduling branch (random output layer) the ``follow``
+    output is sa_lqr over the actuators with a_com > ½ on a usable channel, and the ONNX
+    graph computes the same mask and commands (export_actor checks them)."""
+    from training.export import export_actor
+
+    net, gain = actor("follow")
+    with torch.no_grad():
+        net.com_branch[-1].weight.normal_(0.0, 3.0)
+        net.com_branch[-1].bias.normal_(0.0, 10.0)
+    o = states(300, seed=3)
+    with torch.no_grad():
+        a_com, a_ctrl = net(**obs_tensors(o, True))
+    kap = embedding.kappa(SC, o.csi)
+    marked = ((a_com.double().numpy()[:, SC.M:] > 0.5) & (kap[:, SC.M:] > 0.5)).any(axis=2)
+    owed = o.aoi[:, SC.M:] > 0.5
+    assert (marked != owed).any(axis=1).mean() > 0.2  # the branch departs from the turns
+    u = a_ctrl.double().numpy()
+    ref = gain(o.x_hat, marked)
+    np.testing.assert_allclose(np.where(marked, u, 0.0), ref, rtol=1e-3,
+                               atol=1e-3 * np.abs(ref).max())
+    assert np.all(u[~marked] == 0.0)  # no gain residual at the start: nothing off the set
+    export_actor(net, tmp_path / "f.onnx", SC, {"algo": "gca", "mapping": "gca",
+                                                "knowledge": "success"})
+
+
+def test_follow_from_an_alt_prior_start_is_the_turns_control():
+    """At the prior (zero correction) the marked actuators are the turns: the warm start
+    switched to ``follow`` commands exactly as it did."""
+    turns, _ = actor("turns", seed=1)
+    follow = with_control(turns, "follow")
+    t = obs_tensors(states(400, seed=5), True)
+    with torch.no_grad():
+        a1, u1 = turns(**t)
+        a2, u2 = follow(**t)
+    assert torch.equal(a1, a2) and torch.equal(u1, u2)
+    assert torch.equal(follow.follow_mask(a2, t["csi"]), turns.turn_mask(t["csi"], t["aoi"]))
+    with pytest.raises(ValueError, match="cannot switch"):
+        with_control(actor("turns")[0], "gain")
+
+
+def fitted(seed, steps):
+    net, gain = actor("follow", seed=2)
+    o = states(64, seed=7)
+    kap = embedding.kappa(SC, o.csi)
+    D_e = np.zeros((64, SC.D, SC.L), dtype=bool)
+    # the expert schedules actuator 0 on its best channel where it is usable but not owed
+    n0 = SC.M
+    out = (o.aoi[:, n0] == 0) & (kap[:, n0].max(axis=1) > 0.5)
+    D_e[out, n0, kap[out, n0].argmax(axis=1)] = True
+    data = {"x_hat": o.x_hat, "P": o.P, "u_prev": o.u_prev, "csi": o.csi, "aoi": o.aoi,
+            "expert": D_e, "mask": D_e[:, SC.M:].any(axis=2),
+            "target": np.zeros_like(kap)}
+    fit(net, data, gain, SC, steps=steps, lr=2e-2, batch=64, seed=seed, loss_kind="pairs")
+    return net, o, out
+
+
+@pytest.mark.slow
+def test_pairs_fit_lifts_an_out_of_turn_actuator_past_the_threshold():
+    net, o, out = fitted(seed=0, steps=100)
+    assert out.sum() > 10
+    with torch.no_grad():
+        lg = com_logits(net, **obs_tensors(o, True)).numpy()
+    # prior logit of a waiting actuator: logit(10⁻⁸) ≈ −18.4; now above ½ where scheduled
+    assert np.median(lg[out, SC.M].max(axis=1)) > 0.0
+
+
+def test_pairs_fit_is_a_function_of_its_seed():
+    a, b, c = (fitted(seed=s, steps=5)[0] for s in (1, 1, 2))
+    for p1, p2 in zip(a.parameters(), b.parameters(), strict=True):
+        assert torch.equal(p1, p2)
+    assert any(not torch.equal(p1, p3) for p1, p3 in zip(a.parameters(), c.parameters(),
+                                                          strict=True))
