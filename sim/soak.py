@@ -741,6 +741,8 @@ def soak(transport: str, plants: int, minutes: float, slot_ms: float, scenario_p
         raise ValueError(f"the warm-up ({warmup:g} s) must be shorter than the run "
                          f"({duration:g} s)")
     sc = load(scenario_path)
+    # the code that runs is the code of the start: the tree may change during a long run
+    started = {"date": _utc_now(), "date_is": "start", "git": _git()}
     svc, tmp, log_path = None, None, None
     if url is None:
         tmp = tempfile.TemporaryDirectory(prefix="wncs-soak-")
@@ -775,7 +777,8 @@ def soak(transport: str, plants: int, minutes: float, slot_ms: float, scenario_p
                 "service": "started by the soak" if svc is not None else "given (--url)",
                 "state_every": (state_every or None) if svc is not None else None,
                 "service_log_errors": n_errs,
-                "service_log_excerpt": None if errs is None else _distinct(errs)})
+                "service_log_excerpt": None if errs is None else _distinct(errs),
+                **started})
     return res
 
 
@@ -916,6 +919,12 @@ def _git() -> dict:
     return {"commit": run("rev-parse", "HEAD").strip() or None, "uncommitted": changed}
 
 
+def _utc_now() -> str:
+    import datetime
+
+    return datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+
+
 def _f(v, fmt="{:.2f}", none="—"):
     return none if v is None else fmt.format(v)
 
@@ -939,7 +948,8 @@ def _render(r: dict) -> list[str]:
         f"## {r['transport'].upper()}: {r['plants']} plants, {r['minutes']:g} minutes, "
         f"{r['slot_ms']:g} ms slots", "",
         f"Command: `{r['command']}`", "",
-        f"Run {r['date']} on commit `{(git.get('commit') or 'unknown')[:12]}`"
+        f"Run {'started ' if r.get('date_is') == 'start' else ''}{r['date']} on commit "
+        f"`{(git.get('commit') or 'unknown')[:12]}`"
         + (f" with uncommitted changes in {', '.join(dirty)}" if dirty else "")
         + f"; {r['machine']}. Policy `{r['policy']}`, scenario {r['scenario']}, service "
         f"{r['service']}"
@@ -996,7 +1006,6 @@ def write_report(res: dict, path: str, command: str) -> dict:
     """Put this run into ``path``'s JSON (``.json`` beside it, one entry per transport and
     plant count, ``"http-20"``) and render every entry into ``path`` (Markdown); returns the
     entry."""
-    import datetime
     import platform
 
     p = Path(path)
@@ -1008,9 +1017,7 @@ def write_report(res: dict, path: str, command: str) -> dict:
         doc = {}
     if not isinstance(doc, dict):
         doc = {}
-    entry = {"command": command,
-             "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
-             "git": _git(),
+    entry = {"command": command, "date": _utc_now(), "git": _git(),
              "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python "
                         f"{platform.python_version()}; service and load generator on the "
                         "same machine, loopback", **res}

@@ -119,8 +119,12 @@ def test_short_soak_reports_every_figure_and_nothing_errored(tmp_path, transport
     doc = json.loads(out.with_suffix(".json").read_text())[f"{transport}-2"]
     assert doc["command"].startswith("python -m sim soak --transport " + transport)
     assert doc["date"] and "commit" in doc["git"] and doc["steps"] == rep["steps"]
+    # the date and the code are those of the run's start, not of the report's writing
+    assert (doc["date"], doc["git"]) == (rep["date"], rep["git"])
+    assert doc["date_is"] == "start"
     text = out.read_text()
     assert f"## {transport.upper()}: 2 plants" in text and "p99 drift" in text
+    assert "Run started " in text
 
 
 # --------------------------------------------------------------------------- no orphans

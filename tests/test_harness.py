@@ -286,6 +286,7 @@ def test_summary_percentiles(sc, inproc_runs):
     assert rep["missed_slots"] == 0 and rep["J_true"] > 0
 
 
+@pytest.mark.slow
 def test_restart_mid_run_restores_state(sc, tmp_path):
     """``kill -9`` of the service before slot 35 and a restart from its state directory
     (written every S stepped slots), as ``sim run --spawn --restart-at`` does: the plant

@@ -473,7 +473,8 @@ def test_rejection_draw_gives_up(monkeypatch):
         scn.generate(30, 3, 3, 3, seed=0, method="rejection")
 
 
-@pytest.mark.parametrize("L,N,M", SHIPPED)
+@pytest.mark.parametrize("L,N,M", [
+    pytest.param(*s, marks=pytest.mark.slow) if s == (20, 20, 20) else s for s in SHIPPED])
 def test_generate_reproduces_shipped_files(L, N, M):
     """The shipped files' recipe (sim/calibrate.py make_scenarios): every field as shipped;
     A up to the last bits its product T diag(λ) T⁻¹ takes from the BLAS kernel."""
