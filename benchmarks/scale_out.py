@@ -2,7 +2,7 @@
 and the router's CPU per routed message: one run.
 
     python -m benchmarks.scale_out [--plants 8] [--plants-per-instance K] [--windows 12]
-        [--rounds 20] [--out docs/results/scale-out.md]
+        [--rounds 20] [--batch-window SHARE] [--slot-ms MS] [--out docs/results/scale-out.md]
 
 Clusters of 1, 2 and 4 instances, each under a router of its own (``python -m service
 router``; an instance refuses to join a network where instances shard by other names),
@@ -20,8 +20,10 @@ a plant-slot). Each table's efficiency is against its own 1-instance cluster of 
 run. Beside it, the driver's own CPU (this process: the simulated radios and its zenoh
 session) per plant-slot, the instances' CPU by thread (event loop, zenoh), their
 wake-ups, the slots they stepped together (``wncs_step_batch_size``), and what an idle
-instance costs. Loopback, one machine: the driver, the routers and the instances share
-its cores.
+instance costs. ``--batch-window`` starts the instances with that batch window (a share
+of the plants' slot budget: an instance waits for the uplinks of its other active plants
+to step them together) and ``--slot-ms`` gives the plants that budget. Loopback, one
+machine: the driver, the routers and the instances share its cores.
 """
 
 from __future__ import annotations
@@ -138,7 +140,8 @@ def _key(n: int, plants: int) -> str:
 
 
 def run(plants: int, windows: int, rounds: int, policy: str = "gca",
-        name: str = "L5-N5-M5", per_instance: int | None = None) -> dict:
+        name: str = "L5-N5-M5", per_instance: int | None = None,
+        batch_window: float = 0.0, slot_ms: float | None = None) -> dict:
     sc = load(scenario_path(name))
     services: list[ServiceProcess] = []
     routers: list[subprocess.Popen] = []
@@ -156,16 +159,19 @@ def run(plants: int, windows: int, rounds: int, policy: str = "gca",
             for inst in names:
                 svc = ServiceProcess(free_port(), [
                     "--mode", "client", "--connect", endpoint, "--instance", inst,
-                    "--instances", ",".join(names)], env={"WNCS_LOG_LEVEL": "warning"})
+                    "--instances", ",".join(names), "--batch-window", str(batch_window)],
+                    env={"WNCS_LOG_LEVEL": "warning"})
                 svc.start(timeout_s=120)
                 services.append(svc)
                 procs.append(svc)
             tr = ZenohTransport(endpoint, create_url=procs[0].url, frames="aggregated",
                                 encoding="json")
             ids = [f"n{n}x{n_plants}_p{i}" for i in range(n_plants)]
+            body = {"scenario": sc.name, "policy": policy, "seed": 0}
+            if slot_ms is not None:
+                body["slot_ms"] = slot_ms
             for pid in ids:
-                tr.create(pid, {"scenario": sc.name, "policy": policy, "seed": 0}, sc.M,
-                          sc.N, settle_s=0.0)
+                tr.create(pid, body, sc.M, sc.N, settle_s=0.0)
             spread = {inst: sum(owner_by_rule(p, names) == inst for p in ids) for inst in names}
             clusters.append({"n": n, "plants": n_plants, "procs": procs,
                              "router": router.pid, "tr": tr,
@@ -291,6 +297,16 @@ def _goal(table: dict, runs: dict) -> str:
     return ", ".join(parts)
 
 
+def _window_text(a: dict) -> str:
+    share, ms = a.get("batch_window") or 0.0, a.get("slot_ms")
+    budget = f"{ms:g} ms slot budget" if ms else "the scenario's slot budget"
+    if share <= 0:
+        return f"the instances without a batch window (each drain of the queue a batch), {budget}"
+    return (f"the instances with a batch window of {share:g} of the plants' {budget} (an "
+            "instance waits for the uplinks of its other active plants, "
+            f"{min(share * (ms or 10.0), 5.0):g} ms at most)")
+
+
 def report(res: dict) -> str:
     a = res["args"]
     c = res["clusters"]
@@ -304,10 +320,10 @@ def report(res: dict) -> str:
         f"{res.get('loadavg_after', '?')}). Plants of L5-N5-M5 (`{a['policy']}`), "
         f"{a['windows']} windows of {a['rounds']} lock-step rounds each, the clusters "
         "taking turns window by window; aggregated JSON frames over one router a cluster, "
-        "on loopback. Medians over the windows (p99 beside). Service CPU: the run time of "
-        "the instances' own threads (/proc/PID/task/*/schedstat). The efficiency of a row: "
-        "its plant-slots per service CPU-second over those of the table's 1-instance row, "
-        "both from this run.",
+        f"on loopback; {_window_text(a)}. Medians over the windows (p99 beside). Service "
+        "CPU: the run time of the instances' own threads (/proc/PID/task/*/schedstat). "
+        "The efficiency of a row: its plant-slots per service CPU-second over those of the "
+        "table's 1-instance row, both from this run.",
         "",
         f"## A fixed total: {a['plants']} plants split over 1, 2 and 4 instances",
         "",
@@ -372,11 +388,13 @@ def report(res: dict) -> str:
     if len(xs) >= 2 and max(xs) > min(xs):
         b, a0 = np.polyfit(xs, ys, 1)
         fit = (f" Fitted through the {len(xs)} clusters, a plant-slot costs {a0:.0f} µs plus "
-               f"{b:.0f} µs a batch shared by the slots stepped together. The driver sends "
-               "every plant's uplink at once, and a drain of an instance's queue holds what "
-               "came while it stepped the drain before: fewer uplinks when it serves fewer "
-               "of the plants, and fewer when its plants' uplinks are spread over a longer "
-               "burst of other instances' (a fixed share of more instances).")
+               f"{b:.0f} µs a batch shared by the slots stepped together.")
+        if not a.get("batch_window"):
+            fit += (" The driver sends every plant's uplink at once, and a drain of an "
+                    "instance's queue holds what came while it stepped the drain before: "
+                    "fewer uplinks when it serves fewer of the plants, and fewer when its "
+                    "plants' uplinks are spread over a longer burst of other instances' (a "
+                    "fixed share of more instances).")
     goal = ["The issue's goal, efficiency within 10 % of one instance:"]
     if weak is not None:
         goal.append(f"with a fixed share of {a['plants_per_instance']} plants per instance, "
@@ -404,6 +422,11 @@ def main(argv=None) -> int:
                    help="also clusters of this many plants per instance (1, 2 and 4 times "
                    "it over 1, 2 and 4 instances), as their own table")
     p.add_argument("--policy", default="gca", help="the plants' policy")
+    p.add_argument("--batch-window", type=float, default=0.0,
+                   help="the instances' batch window, a share of the plants' slot budget "
+                   "(default 0: each drain of the queue is a batch)")
+    p.add_argument("--slot-ms", type=float, default=None,
+                   help="the plants' slot budget (default: the scenario's)")
     p.add_argument("--out", default=None, help="write the report (.md) and .json here")
     a = p.parse_args(argv)
     cmd = "python -m benchmarks.scale_out " + " ".join(
@@ -416,7 +439,8 @@ def main(argv=None) -> int:
            "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python "
            f"{platform.python_version()}"}
     res["clusters"] = run(a.plants, a.windows, a.rounds, a.policy,
-                          per_instance=a.plants_per_instance)
+                          per_instance=a.plants_per_instance,
+                          batch_window=a.batch_window, slot_ms=a.slot_ms)
     res["loadavg_after"] = _loadavg()
     text = report(res)
     print(text)

@@ -35,8 +35,8 @@ def parse_args(argv=None) -> dict:
     p.add_argument("--batch", action=argparse.BooleanOptionalAction, default=None,
                    help="step HTTP requests that arrive together in one go (default: on)")
     p.add_argument("--batch-window", type=float, metavar="SHARE",
-                   help="how long an HTTP step may wait to share a batch, as a share of its "
-                   "plant's slot budget (default 0: one event-loop iteration)")
+                   help="how long a step (HTTP, zenoh CSI or uplink) may wait to share a "
+                   "batch, as a share of its plant's slot budget (default 0: no wait)")
     p.add_argument("--state-dir", type=Path, help="persist controller state here")
     p.add_argument("--state-every", type=int, help="write state every S slots")
     p.add_argument("--token", help="bearer token for mutating endpoints")

@@ -100,12 +100,13 @@ class SlotSettings(BaseModel):
         "run a model for all their plants); off: each alone, in arrival order."
     )
     batch_window: float = Field(
-        0.0, ge=0, le=0.5, description="How long an HTTP step request may wait for others "
-        "to share its batch, as a share of its plant's slot budget (0.05: 500 us of a 10 ms "
-        "slot; 5 ms at most; off by default: docs/results/load-http.md). The batch runs when "
-        "its earliest such wait is over, at once "
-        "when every plant that stepped within its last two budgets has a request in it or "
-        "it holds 16; 0: only the requests of one event-loop iteration are stepped together."
+        0.0, ge=0, le=0.5, description="How long a step (an HTTP step request, a zenoh CSI "
+        "or uplink) may wait for others to share its batch, as a share of its plant's slot "
+        "budget (0.05: 500 us of a 10 ms slot; 5 ms at most; off by default: "
+        "docs/results/load-http.md, docs/results/scale-out.md). The batch runs when its "
+        "earliest such wait is over, at once when every plant that stepped within its last "
+        "two budgets has a step in it (HTTP: or it holds 16); 0: only the steps of one "
+        "event-loop iteration (HTTP) or of one drain of the zenoh queue are stepped together."
     )
 
 

@@ -71,6 +71,7 @@ SNAPSHOT_VERSION = 1
 GAP_HELD = 50  # lost slots propagated after the estimator's bound took hold
 GAP_MAX = 10_000  # lost slots of one gap propagated at most (a stable plant is stationary)
 AOI_MAX = 2**62  # AoI stops counting here (int64)
+BATCH_MAX_WAIT_NS = 5_000_000  # the longest a step waits for its batch (slot.batch_window)
 RUN_ENDS_AFTER = 100  # slots without a stage failing that end its run of failures (logging)
 
 

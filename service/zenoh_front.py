@@ -50,7 +50,7 @@ import zenoh
 from pydantic import AllowInfNan, BaseModel, ConfigDict, Strict, ValidationError
 
 from .config import ZenohSettings
-from .controller import step_batch
+from .controller import BATCH_MAX_WAIT_NS, step_batch
 from .errors import BadInputError, PlantNotFoundError, SlotConflictError
 from .schemas import (
     Gain,
@@ -79,6 +79,7 @@ OUTPUT_KEYS = ("wncs/{plant}/schedule", "wncs/{plant}/actuator/{n}/cmd",
 QUERYABLE_KEYS = ("wncs/{plant}/step",)
 SUBSCRIBED = "wncs/*/**"  # every input through one subscriber (see start)
 _INPUTS = frozenset(k.split("/")[2] for k in INPUT_KEYS)
+_CLOSING = frozenset(("csi", "uplink"))  # the keys whose message closes a slot
 _ENC_JSON = zenoh.Encoding.APPLICATION_JSON
 _ENC_DOWN = zenoh.Encoding(DOWNLINK_BINARY)
 
@@ -150,6 +151,13 @@ class ZenohFront:
         self._max_bytes = (math.inf if services is None
                            else services.settings.security.max_body_bytes)
         self._wake: asyncio.Event | None = None
+        # the batch window (slot.batch_window): each plant's latest slot-closing message
+        # (a CSI or an uplink) by its receipt, and, while the slot task waits for a batch,
+        # the active plants whose closing has not come yet (under _lock); _full is set
+        # when the last of them comes
+        self._last_close: dict[str, int] = {}
+        self._expect: set[str] | None = None
+        self._full: asyncio.Event | None = None
         self._loop = None
         self._events = None  # the transport events listener (zenoh_sessions metric)
         self._refused: dict[str, int] = {}  # slots refused in a row, per plant (logged once)
@@ -164,6 +172,7 @@ class ZenohFront:
     async def start(self):
         self._loop = asyncio.get_running_loop()
         self._wake = asyncio.Event()
+        self._full = asyncio.Event()
         # the whole settings (the HTTP token too) for the start check, which may refuse
         conf, warnings = service_config(
             self.svc.settings.model_copy(update={"zenoh": self.settings}))
@@ -270,6 +279,7 @@ class ZenohFront:
         parts = key.split("/", 2)
         plant = parts[1] if len(parts) > 1 else "?"
         z = self.settings
+        wake = None
         with self._lock:
             queued = self._queued.get(plant, 0)
             if n_bytes > self._max_bytes:
@@ -281,11 +291,19 @@ class ZenohFront:
                 self._inbox.append(item)
                 self._queued[plant] = queued + 1
                 self._queued_bytes += n_bytes
-            if self._armed:
-                return
-            self._armed = True
+                if item[0] == "sample" and len(parts) == 3 and parts[2] in _CLOSING:
+                    self._last_close[plant] = item[-1]
+                    if self._expect:
+                        self._expect.discard(plant)
+                        if not self._expect:
+                            wake = self._full  # the batch the slot task waits for is full
+            if wake is None:
+                if self._armed:
+                    return
+                self._armed = True
+                wake = self._wake
         try:
-            self._loop.call_soon_threadsafe(self._wake.set)
+            self._loop.call_soon_threadsafe(wake.set)
         except RuntimeError:  # the loop closed while zenoh still delivered (shutdown)
             pass
 
@@ -294,6 +312,7 @@ class ZenohFront:
         while True:
             await self._wake.wait()
             self._wake.clear()
+            await self._gather()
             with self._lock:
                 items = list(self._inbox)
                 self._inbox.clear()
@@ -307,6 +326,53 @@ class ZenohFront:
             for plant, n in oversize.items():
                 self._drop(plant, "malformed", n)
             self._drain(items)
+
+    async def _gather(self) -> None:
+        """With a batch window (``slot.batch_window`` > 0), wait for the slot-closing
+        messages (CSI, uplinks) of the other active plants to share the batch.
+
+        An active plant is one of this instance whose closing came within its last two
+        slot budgets. The wait counts from the receipt of the oldest closing in the inbox
+        and lasts the window's share of the shortest budget among the active plants,
+        5 ms at most; it ends at once when every active plant has a closing in the inbox
+        (a lone plant, or a fleet whose messages came in one burst, never waits out the
+        window). The wait counts in each reply's ``timing_us.total``, as over HTTP.
+        """
+        share = self.svc.settings.slot.batch_window
+        if share <= 0:
+            return
+        plants = self.svc.plants.plants
+        with self._lock:
+            first = next((it[-1] for it in self._inbox if it[0] == "sample"
+                          and it[1].count("/") == 2 and it[1].rsplit("/", 1)[1] in _CLOSING),
+                         None)
+            if first is None:
+                return
+            now = time.perf_counter_ns()
+            expect, budget_ms = set(), math.inf
+            for pid, t in list(self._last_close.items()):
+                ctl = plants.get(pid)
+                if ctl is None or now - t > 2e6 * ctl.slot_ms:
+                    del self._last_close[pid]
+                    continue
+                budget_ms = min(budget_ms, ctl.slot_ms)
+                expect.add(pid)
+            expect -= {it[1].split("/", 2)[1] for it in self._inbox if it[0] == "sample"
+                       and it[1].count("/") == 2 and it[1].rsplit("/", 1)[1] in _CLOSING}
+            if not expect:
+                return
+            delay = (first + min(share * budget_ms * 1e6, BATCH_MAX_WAIT_NS) - now) / 1e9
+            if delay <= 0:
+                return
+            self._expect = expect
+            self._full.clear()
+        try:
+            await asyncio.wait_for(self._full.wait(), delay)
+        except TimeoutError:
+            pass
+        finally:
+            with self._lock:
+                self._expect = None
 
     def _drain(self, items) -> None:
         """Handle what the callbacks handed over, in order."""

@@ -24,7 +24,7 @@ from typing import Annotated
 from fastapi import APIRouter, Path, Request, Response
 from pydantic import ValidationError
 
-from ..controller import step_batch
+from ..controller import BATCH_MAX_WAIT_NS, step_batch
 from ..errors import PlantNotFoundError
 from ..schemas import PLANT_ID, StepReply, parse_step
 from . import replies
@@ -121,7 +121,7 @@ def handle_step(svc: Services, plant_id: str, raw: bytes, authorization: bytes |
 
 MAX_BATCH = 16
 """The most requests one batch holds; a request beyond it opens the next batch."""
-MAX_WAIT_NS = 5_000_000
+MAX_WAIT_NS = BATCH_MAX_WAIT_NS
 """The longest a request waits for its batch, whatever its plant's budget (5 ms)."""
 
 
