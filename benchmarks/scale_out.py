@@ -141,13 +141,18 @@ def _key(n: int, plants: int) -> str:
 
 def run(plants: int, windows: int, rounds: int, policy: str = "gca",
         name: str = "L5-N5-M5", per_instance: int | None = None,
-        batch_window: float = 0.0, slot_ms: float | None = None) -> dict:
+        batch_windows: tuple[float, ...] = (0.0,), slot_ms: float | None = None) -> dict:
+    """The clusters' figures: those of the first batch window, and, with more than one,
+    each window's under ``by_window`` (the clusters of every window take turns in one run;
+    a window's clusters have the instance names, plant ids and so the spread of the
+    first's, each under a router of its own)."""
     sc = load(scenario_path(name))
     services: list[ServiceProcess] = []
     routers: list[subprocess.Popen] = []
     try:
         clusters = []
-        for n, n_plants in _configs(plants, per_instance):
+        for bw, (n, n_plants) in ((bw, c) for bw in batch_windows
+                                  for c in _configs(plants, per_instance)):
             # a router a cluster: an instance refuses to join a network where instances
             # of another rule answer
             zport = free_port()
@@ -159,7 +164,7 @@ def run(plants: int, windows: int, rounds: int, policy: str = "gca",
             for inst in names:
                 svc = ServiceProcess(free_port(), [
                     "--mode", "client", "--connect", endpoint, "--instance", inst,
-                    "--instances", ",".join(names), "--batch-window", str(batch_window)],
+                    "--instances", ",".join(names), "--batch-window", str(bw)],
                     env={"WNCS_LOG_LEVEL": "warning"})
                 svc.start(timeout_s=120)
                 services.append(svc)
@@ -173,7 +178,7 @@ def run(plants: int, windows: int, rounds: int, policy: str = "gca",
             for pid in ids:
                 tr.create(pid, body, sc.M, sc.N, settle_s=0.0)
             spread = {inst: sum(owner_by_rule(p, names) == inst for p in ids) for inst in names}
-            clusters.append({"n": n, "plants": n_plants, "procs": procs,
+            clusters.append({"n": n, "plants": n_plants, "procs": procs, "window": bw,
                              "router": router.pid, "tr": tr,
                              "ids": ids, "loop": Loop(sc, n_plants),
                              "spread": spread, "cpu": [], "routing": [], "driver": [],
@@ -238,8 +243,22 @@ def run(plants: int, windows: int, rounds: int, policy: str = "gca",
         for router in routers:
             router.terminate()
             router.wait(30)
-    out = {"idle_cpu_us_per_instance_s": idle, "idle_roles_us_per_instance_s": idle_roles,
-           "idle_wakeups_per_instance_s": idle_wakeups, "runs": {}, "tables": {}}
+    by_window = {}
+    for bw in batch_windows:
+        by_window[f"{bw:g}"] = _figures([c for c in clusters if c["window"] == bw], plants,
+                                        per_instance)
+        by_window[f"{bw:g}"].update({
+            "idle_cpu_us_per_instance_s": idle, "idle_roles_us_per_instance_s": idle_roles,
+            "idle_wakeups_per_instance_s": idle_wakeups})
+    out = dict(by_window[f"{batch_windows[0]:g}"])
+    if len(batch_windows) > 1:
+        out["by_window"] = by_window
+    return out
+
+
+def _figures(clusters: list, plants: int, per_instance: int | None) -> dict:
+    """The runs (by cluster) and tables of one batch window's clusters."""
+    out = {"runs": {}, "tables": {}}
     for c in clusters:
         med = float(np.median(c["cpu"]))
         bsum, bcount = c["batches"]
@@ -297,8 +316,20 @@ def _goal(table: dict, runs: dict) -> str:
     return ", ".join(parts)
 
 
+def _shares(text: str) -> tuple[float, ...]:
+    out = tuple(float(x) for x in text.split(","))
+    if not out or any(not 0 <= x <= 0.5 for x in out) or len(set(out)) != len(out):
+        raise argparse.ArgumentTypeError(f"{text!r}: distinct shares in [0, 0.5], by commas")
+    return out
+
+
+def _primary(a: dict) -> float:
+    bw = a.get("batch_window") or 0.0
+    return float(bw[0] if isinstance(bw, (list, tuple)) else bw)
+
+
 def _window_text(a: dict) -> str:
-    share, ms = a.get("batch_window") or 0.0, a.get("slot_ms")
+    share, ms = _primary(a), a.get("slot_ms")
     budget = f"{ms:g} ms slot budget" if ms else "the scenario's slot budget"
     if share <= 0:
         return f"the instances without a batch window (each drain of the queue a batch), {budget}"
@@ -389,7 +420,7 @@ def report(res: dict) -> str:
         b, a0 = np.polyfit(xs, ys, 1)
         fit = (f" Fitted through the {len(xs)} clusters, a plant-slot costs {a0:.0f} µs plus "
                f"{b:.0f} µs a batch shared by the slots stepped together.")
-        if not a.get("batch_window"):
+        if not _primary(a):
             fit += (" The driver sends every plant's uplink at once, and a drain of an "
                     "instance's queue holds what came while it stepped the drain before: "
                     "fewer uplinks when it serves fewer of the plants, and fewer when its "
@@ -410,7 +441,42 @@ def report(res: dict) -> str:
         "also take turns on the cores.",
         "",
     ]
+    if "by_window" in c:
+        lines += _windows_section(c["by_window"], _primary(a))
     return "\n".join(lines)
+
+
+def _windows_section(by_window: dict, first: float) -> list[str]:
+    """Each configuration under every batch window of the run, against the first's."""
+    base = by_window[f"{first:g}"]["runs"]
+    lines = [
+        "## The batch windows side by side",
+        "",
+        "The same configurations (instance names, plant ids, spread) under each batch window "
+        f"of this run, the clusters of all windows taking turns; the ratio is the service "
+        f"CPU per plant-slot over that of window {first:g}.",
+        "",
+        "| window | instances | plants | service CPU per plant-slot (µs) | against window "
+        f"{first:g} | slots stepped together | round (ms) | missed |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for w, fig in by_window.items():
+        for k, r in fig["runs"].items():
+            mb = r.get("mean_batch")
+            lines.append(
+                f"| {w} | {r['instances']} | {r['plants']} | {r['service_cpu_us']['p50']:.0f} | "
+                f"{r['service_cpu_us']['p50'] / base[k]['service_cpu_us']['p50']:.2f} | "
+                f"{'–' if mb is None else f'{mb:.1f}'} | {r['round_ms']['p50']:.1f} | "
+                f"{r['missed']} |")
+    lines.append("")
+    for w, fig in by_window.items():
+        t = fig["tables"]
+        goal = [f"Window {w}, efficiency within 10 % of one instance:"]
+        if "fixed_per_instance" in t:
+            goal.append(f"with the fixed share, {_goal(t['fixed_per_instance'], fig['runs'])};")
+        goal.append(f"with the fixed total, {_goal(t['fixed_total'], fig['runs'])}.")
+        lines += [" ".join(goal), ""]
+    return lines
 
 
 def main(argv=None) -> int:
@@ -422,15 +488,18 @@ def main(argv=None) -> int:
                    help="also clusters of this many plants per instance (1, 2 and 4 times "
                    "it over 1, 2 and 4 instances), as their own table")
     p.add_argument("--policy", default="gca", help="the plants' policy")
-    p.add_argument("--batch-window", type=float, default=0.0,
+    p.add_argument("--batch-window", type=_shares, default=(0.0,),
                    help="the instances' batch window, a share of the plants' slot budget "
-                   "(default 0: each drain of the queue is a batch)")
+                   "(default 0: each drain of the queue is a batch); a comma list runs the "
+                   "clusters of each window in the same run, the first's tables the page's, "
+                   "the others beside them")
     p.add_argument("--slot-ms", type=float, default=None,
                    help="the plants' slot budget (default: the scenario's)")
     p.add_argument("--out", default=None, help="write the report (.md) and .json here")
     a = p.parse_args(argv)
     cmd = "python -m benchmarks.scale_out " + " ".join(
-        f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if v is not None)
+        f"--{k.replace('_', '-')} {','.join(f'{x:g}' for x in v) if isinstance(v, tuple) else v}"
+        for k, v in vars(a).items() if v is not None)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
                             capture_output=True, text=True).stdout.strip() or None
     res = {"command": cmd, "args": vars(a), "commit": commit,
@@ -440,7 +509,7 @@ def main(argv=None) -> int:
            f"{platform.python_version()}"}
     res["clusters"] = run(a.plants, a.windows, a.rounds, a.policy,
                           per_instance=a.plants_per_instance,
-                          batch_window=a.batch_window, slot_ms=a.slot_ms)
+                          batch_windows=a.batch_window, slot_ms=a.slot_ms)
     res["loadavg_after"] = _loadavg()
     text = report(res)
     print(text)

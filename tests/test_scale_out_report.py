@@ -4,9 +4,11 @@
 
 from __future__ import annotations
 
+import argparse
+
 import pytest
 
-from benchmarks.scale_out import _configs, _key, efficiency, report
+from benchmarks.scale_out import _configs, _key, _shares, efficiency, report
 
 
 def test_the_clusters_of_both_tables_each_once():
@@ -56,3 +58,28 @@ def test_the_page_says_which_table_meets_the_goal(res):
             "instances (0.62)") in text
     assert "(2 instances of 32 plants) is one cluster, measured once" in text
     assert "load average before the run 1.0, after it 2.0" in text
+
+
+def test_a_second_batch_window_is_compared_config_by_config(res):
+    c = res["clusters"]
+    other = {k: _run(r["instances"], r["plants"], r["service_cpu_us"]["p50"] * 1.25)
+             for k, r in c["runs"].items()}
+    second = {"runs": other, "tables": {
+        "fixed_total": efficiency(other, ["1x32", "2x32", "4x32"]),
+        "fixed_per_instance": efficiency(other, ["1x16", "2x32", "4x64"])}}
+    c["by_window"] = {"0.1": {"runs": c["runs"], "tables": c["tables"]}, "0": second}
+    res["args"].update(batch_window=[0.1, 0.0], slot_ms=50.0)
+    text = report(res)
+    assert "a batch window of 0.1 of the plants' 50 ms slot budget" in text
+    assert "## The batch windows side by side" in text
+    assert "| 0 | 4 | 64 | 800 | 1.25 | 16.0 | 800.0 | 0 |" in text
+    assert "| 0.1 | 4 | 64 | 640 | 1.00 |" in text
+    assert ("Window 0, efficiency within 10 % of one instance: with the fixed share, met "
+            "with 2 instances (1.09)") in text
+
+
+def test_batch_windows_parse_as_distinct_shares():
+    assert _shares("0.1,0") == (0.1, 0.0)
+    for bad in ("0.1,0.1", "0.6", "-0.1", "x"):
+        with pytest.raises((argparse.ArgumentTypeError, ValueError)):
+            _shares(bad)
