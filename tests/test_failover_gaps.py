@@ -1,8 +1,8 @@
 """Failover beyond one takeover (docs/service.md, Scale-out): a standby's snapshots kept in
 its state directory (a restarted standby still takes over), the epoch rule of an owner that
 comes back when its plant's taker is gone too, the standby rule of ``--workers``, refused
-and late snapshots, a router restart under a sharded cluster, and one log line per run of
-failing zenoh messages.
+and late snapshots, a router restart under a sharded cluster (once, flapping, and for
+good), and one log line per run of failing zenoh messages.
 
 In-process, as tests/test_failover.py: a router session and instances a (owner) and b
 (standby for a) on loopback, the simulator's zenoh transport as the plants' devices and
@@ -435,6 +435,64 @@ def test_an_owner_gone_while_the_router_was_down_is_taken_over_once_the_standby_
                 for p in drv.plants:
                     r = drv.slot(p, s)
                     assert r is not None and r["epoch"] == back[p][1]
+    finally:
+        if drv is not None:
+            drv.close()
+        router.close()
+
+
+def test_a_flapping_router_the_standby_takes_nothing_over():
+    """The router goes and comes back three times, each time before the standby's grace
+    for rejoining is over: every plant answers again on its owner at epoch 0 after each
+    return, and the standby, which saw the owner's tokens go each time, took nothing."""
+    port = free_port()
+    router = _router(port)
+    drv = None
+    try:
+        with TestClient(_inst("a", port, assign={"p1": "a", "p2": "b"})) as a, \
+                TestClient(_inst("b", port, standby=["a"],
+                                 assign={"p1": "a", "p2": "b"})) as b:
+            drv = _stepping(port, a, b)
+            first = 3
+            for _ in range(3):
+                router.close()
+                router = _router(port)
+                back, replies = _answered_again(drv, first, 197)
+                assert set(back) == {"p1", "p2"} and all(r["epoch"] == 0 for r in replies)
+                first = max(s for s, _ in back.values()) + 1
+            assert "p1" in a.app.state.svc.plants and "p1" not in b.app.state.svc.plants
+            assert _made(b.app.state.svc.cluster.epochs) == {"p2": 0}
+    finally:
+        if drv is not None:
+            drv.close()
+        router.close()
+
+
+def test_a_router_that_never_returns_the_owner_steps_on_and_the_standby_takes_nothing():
+    """The router goes for good: the owner still answers its plant's steps over HTTP at
+    epoch 0, slot after slot, and the standby, cut off, takes nothing over however long it
+    waits (three times its grace for rejoining)."""
+    port = free_port()
+    router = _router(port)
+    drv = None
+    try:
+        with TestClient(_inst("a", port, assign={"p1": "a", "p2": "b"})) as a, \
+                TestClient(_inst("b", port, standby=["a"], assign={"p1": "a", "p2": "b"},
+                                 rejoin_grace_s=0.5)) as b:
+            drv = _stepping(port, a, b)
+            drv.close()
+            drv = None
+            router.close()
+            rng = np.random.default_rng(3)
+            end = time.monotonic() + 3 * 0.5 + 1.0
+            s = 3
+            while time.monotonic() < end or s < 13:
+                r = _step(a, "p1", s, rng)
+                assert r["slot"] == s and r["epoch"] == 0 and not r["fallback"]
+                s += 1
+                time.sleep(0.05)
+            assert "p1" not in b.app.state.svc.plants
+            assert _made(b.app.state.svc.cluster.epochs) == {"p2": 0}
     finally:
         if drv is not None:
             drv.close()
