@@ -156,6 +156,8 @@ class ZenohFront:
         # the active plants whose closing has not come yet (under _lock); _full is set
         # when the last of them comes
         self._last_close: dict[str, int] = {}
+        self._windowed = (services is not None
+                          and services.settings.slot.batch_window > 0)  # else not kept
         self._expect: set[str] | None = None
         self._full: asyncio.Event | None = None
         self._loop = None
@@ -291,7 +293,8 @@ class ZenohFront:
                 self._inbox.append(item)
                 self._queued[plant] = queued + 1
                 self._queued_bytes += n_bytes
-                if item[0] == "sample" and len(parts) == 3 and parts[2] in _CLOSING:
+                if (self._windowed and item[0] == "sample" and len(parts) == 3
+                        and parts[2] in _CLOSING):
                     self._last_close[plant] = item[-1]
                     if self._expect:
                         self._expect.discard(plant)

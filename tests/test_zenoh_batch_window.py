@@ -158,3 +158,25 @@ def test_the_wait_is_capped_whatever_the_budget(monkeypatch):
     _active(front, "a", "b")
     batches = asyncio.run(_run(front, lambda f: _close(f, "a"), until=1, timeout_s=10.0))
     assert [plants for _, plants in batches] == [["a"]]
+
+
+def test_without_a_window_no_plant_is_remembered_and_with_one_only_known_plants_stay():
+    """A flood of made-up plant names' CSI leaves nothing behind: without a window the
+    front keeps no receipts; with one, a drain forgets the plants it does not serve."""
+    front = _front(0.0, {"a": 10.0})
+    front._loop = types.SimpleNamespace(call_soon_threadsafe=lambda *a: None)
+    front._wake = asyncio.Event()
+    for k in range(1000):
+        _close(front, f"made-up-{k}", "csi")
+    assert front._last_close == {}
+
+    front = _front(0.5, {"a": 3.6e6})
+
+    def flood(f):
+        for k in range(1000):
+            _close(f, f"made-up-{k}", "csi")
+
+    asyncio.run(_run(front, flood, until=1, timeout_s=5.0))
+    assert set(front._last_close) <= {f"made-up-{k}" for k in range(1000)}
+    asyncio.run(_run(front, lambda f: _close(f, "a"), until=2, timeout_s=5.0))
+    assert set(front._last_close) == {"a"}
