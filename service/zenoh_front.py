@@ -156,8 +156,9 @@ class ZenohFront:
         # the active plants whose closing has not come yet (under _lock); _full is set
         # when the last of them comes
         self._last_close: dict[str, int] = {}
-        self._windowed = (services is not None
-                          and services.settings.slot.batch_window > 0)  # else not kept
+        # the window's share of the budget, read once (the settings do not change)
+        self._share = 0.0 if services is None else services.settings.slot.batch_window
+        self._windowed = self._share > 0  # else no receipt is kept
         self._expect: set[str] | None = None
         self._full: asyncio.Event | None = None
         self._loop = None
@@ -315,7 +316,10 @@ class ZenohFront:
         while True:
             await self._wake.wait()
             self._wake.clear()
-            await self._gather()
+            try:
+                await self._gather()
+            except Exception:  # a bug in the wait must not stop the slot task: no wait
+                self._failed("the batch window's wait")
             with self._lock:
                 items = list(self._inbox)
                 self._inbox.clear()
@@ -341,7 +345,7 @@ class ZenohFront:
         (a lone plant, or a fleet whose messages came in one burst, never waits out the
         window). The wait counts in each reply's ``timing_us.total``, as over HTTP.
         """
-        share = self.svc.settings.slot.batch_window
+        share = self._share
         if share <= 0:
             return
         plants = self.svc.plants.plants

@@ -180,3 +180,24 @@ def test_without_a_window_no_plant_is_remembered_and_with_one_only_known_plants_
     assert set(front._last_close) <= {f"made-up-{k}" for k in range(1000)}
     asyncio.run(_run(front, lambda f: _close(f, "a"), until=2, timeout_s=5.0))
     assert set(front._last_close) == {"a"}
+
+
+def test_a_failing_wait_does_not_stop_the_slot_task():
+    """A bug in the wait is counted and the queue is drained without it, every time."""
+    front = _front(0.5, {"a": 3.6e6, "b": 3.6e6})
+    failed = []
+    front._failed = failed.append
+
+    async def broken():
+        raise RuntimeError("a bug")
+
+    front._gather = broken
+
+    def feed(f):
+        _close(f, "a")
+        time.sleep(0.05)
+        _close(f, "b")
+
+    batches = asyncio.run(_run(front, feed, until=2, timeout_s=5.0))
+    assert [plants for _, plants in batches] == [["a"], ["b"]]
+    assert failed == ["the batch window's wait"] * 2

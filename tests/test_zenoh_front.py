@@ -181,7 +181,8 @@ def test_the_inbox_is_bounded_per_plant_in_messages_and_bytes():
             pass
 
     svc = types.SimpleNamespace(settings=types.SimpleNamespace(
-        security=types.SimpleNamespace(max_body_bytes=1024)))
+        security=types.SimpleNamespace(max_body_bytes=1024),
+        slot=types.SimpleNamespace(batch_window=0.0)))
     front = ZenohFront(ZenohSettings(enabled=True, queue_size=500, plant_queue_size=100,
                                      queue_bytes=20_000), services=svc)
     front._loop, front._wake = Loop(), asyncio.Event()
