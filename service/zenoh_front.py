@@ -161,6 +161,9 @@ class ZenohFront:
         self._windowed = self._share > 0  # else no receipt is kept
         self._expect: set[str] | None = None
         self._full: asyncio.Event | None = None
+        # the plants with a closing in the inbox, and the receipt of its first (under _lock)
+        self._closing_in: set[str] = set()
+        self._first_close: int | None = None
         self._loop = None
         self._events = None  # the transport events listener (zenoh_sessions metric)
         self._refused: dict[str, int] = {}  # slots refused in a row, per plant (logged once)
@@ -297,6 +300,9 @@ class ZenohFront:
                 if (self._windowed and item[0] == "sample" and len(parts) == 3
                         and parts[2] in _CLOSING):
                     self._last_close[plant] = item[-1]
+                    self._closing_in.add(plant)
+                    if self._first_close is None:
+                        self._first_close = item[-1]
                     if self._expect:
                         self._expect.discard(plant)
                         if not self._expect:
@@ -323,6 +329,7 @@ class ZenohFront:
             with self._lock:
                 items = list(self._inbox)
                 self._inbox.clear()
+                self._closing_in, self._first_close = set(), None
                 self._queued.clear()
                 self._queued_bytes = 0
                 overflow, self._overflow = self._overflow, {}
@@ -350,9 +357,7 @@ class ZenohFront:
             return
         plants = self.svc.plants.plants
         with self._lock:
-            first = next((it[-1] for it in self._inbox if it[0] == "sample"
-                          and it[1].count("/") == 2 and it[1].rsplit("/", 1)[1] in _CLOSING),
-                         None)
+            first = self._first_close
             if first is None:
                 return
             now = time.perf_counter_ns()
@@ -364,8 +369,7 @@ class ZenohFront:
                     continue
                 budget_ms = min(budget_ms, ctl.slot_ms)
                 expect.add(pid)
-            expect -= {it[1].split("/", 2)[1] for it in self._inbox if it[0] == "sample"
-                       and it[1].count("/") == 2 and it[1].rsplit("/", 1)[1] in _CLOSING}
+            expect -= self._closing_in
             if not expect:
                 return
             delay = (first + min(share * budget_ms * 1e6, BATCH_MAX_WAIT_NS) - now) / 1e9
