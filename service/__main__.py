@@ -20,6 +20,8 @@ import sys  # noqa: E402
 import tempfile  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+from pydantic import ValidationError  # noqa: E402
+
 from .config import Settings, get_settings  # noqa: E402
 
 
@@ -131,6 +133,19 @@ def settings_from(argv=None) -> Settings:
     return Settings.model_validate(data)
 
 
+def setting_errors(e: ValidationError) -> list[str]:
+    """Each error of a :class:`Settings` validation as one line naming its environment
+    variable (``slot.batch_window``: ``WNCS_SLOT__BATCH_WINDOW``), which the flags set too."""
+    out = []
+    for err in e.errors():
+        loc = [str(p) for p in err.get("loc", ()) if not isinstance(p, int)]
+        var = "WNCS_" + "__".join(p.upper() for p in loc) if loc else "a setting"
+        got = err.get("input")
+        shown = "" if isinstance(got, dict) or got is None else f" (got {str(got)[:80]!r})"
+        out.append(f"{var}: {err.get('msg', 'invalid')}{shown}")
+    return out
+
+
 def serve(app, settings: Settings) -> None:
     """Serve the ASGI ``app`` on ``settings.server`` in this process until SIGTERM or SIGINT
     (lifespan on, no access log, one event loop; ``benchmarks/`` runs its reference app
@@ -240,7 +255,13 @@ def main(argv=None) -> int:
         from .supervisor import take_standby
 
         argv, standby = take_standby(argv)
-    settings = settings_from(argv)
+    try:
+        settings = settings_from(argv)
+    except ValidationError as e:
+        # one line a setting at fault, named by its variable, no trace
+        for line in setting_errors(e):
+            print(f"error: {line}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if router or workers > 1:

@@ -47,6 +47,7 @@ def build_services(settings: Settings) -> Services:
         scenarios_dir=settings.scenarios_dir, models_dir=settings.models_dir,
         model_default=settings.model.default, loss_rates_file=settings.model.loss_rates,
         models=models, metrics=metrics, slot_ms=settings.slot.slot_ms,
+        kernels=settings.kernels, kernel_cache=settings.kernel_cache,
     )
     cluster = Cluster(settings, metrics)
     default = None

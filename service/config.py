@@ -211,6 +211,15 @@ class Settings(BaseSettings):
         "uvloop) or granian (its embedded server on a uvloop event loop). "
         "docs/results/server-stack.md compares the two."
     )
+    kernels: Literal["numba", "numpy"] = Field(
+        "numba", description="The slot kernels: numba (compiled, or loaded from their cache, "
+        "at start) or numpy (the references: slower, no compiler)."
+    )
+    kernel_cache: Path | None = Field(
+        None, description="Cache directory of the numba slot kernels (default: beside the "
+        "package, which the image fills at build time). Missing, stale or read-only, it "
+        "never fails the start: the kernels are compiled in memory."
+    )
     model: ModelSettings = Field(default_factory=ModelSettings)
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
     slot: SlotSettings = Field(default_factory=SlotSettings)

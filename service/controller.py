@@ -28,7 +28,6 @@ import functools
 import json
 import logging
 import math
-import os
 import re
 import time
 from concurrent.futures import Future
@@ -882,18 +881,17 @@ def _warm_request(ctl: PlantController, slot: int, reply: dict | None, rng):
     return StepBody(slot, csi, meas[1:], acks[:-1])
 
 
-def warm_kernels() -> dict:
+def warm_kernels(mode: str = "numba", cache=None) -> dict:
     """Compile (or load from their cache) the slot kernels of :mod:`wncs.kernels`, once a
     process, before the first plant is built: nothing is compiled on a slot path.
 
-    ``WNCS_KERNELS=numpy`` runs the numpy references instead; ``WNCS_KERNEL_CACHE`` names
-    the cache directory (default :data:`wncs.kernels.DEFAULT_CACHE`, beside the package:
-    the image fills it at build time). A cache that is missing, stale or read-only never
-    fails the start: the kernels are compiled in memory. Returns
-    :func:`wncs.kernels.status`."""
+    ``mode`` ``numpy`` (``Settings.kernels``, ``WNCS_KERNELS``) runs the numpy references
+    instead; ``cache`` (``Settings.kernel_cache``, ``WNCS_KERNEL_CACHE``) names the cache
+    directory (default :data:`wncs.kernels.DEFAULT_CACHE`, beside the package: the image
+    fills it at build time). A cache that is missing, stale or read-only never fails the
+    start: the kernels are compiled in memory. Returns :func:`wncs.kernels.status`."""
     first = not wncs.kernels.warmed()
-    mode = os.environ.get("WNCS_KERNELS", "numba").strip().lower()
-    cache = os.environ.get("WNCS_KERNEL_CACHE") or wncs.kernels.DEFAULT_CACHE
+    cache = str(cache) if cache else wncs.kernels.DEFAULT_CACHE
     t0 = time.perf_counter()
     wncs.kernels.warm(cache, enabled=mode != "numpy")
     st = wncs.kernels.status()
@@ -914,8 +912,9 @@ class Plants:
 
     def __init__(self, *, scenarios_dir: Path, models_dir: Path, model_default: str,
                  loss_rates_file: str, models: ModelStore, metrics: Metrics,
-                 slot_ms: float | None = None, calibrator: Calibrator | None = None):
-        warm_kernels()
+                 slot_ms: float | None = None, calibrator: Calibrator | None = None,
+                 kernels: str = "numba", kernel_cache=None):
+        warm_kernels(kernels, kernel_cache)
         self.kernels = wncs.kernels.compiled()  # None: the numpy references (and for a test)
         self.scenarios_dir = Path(scenarios_dir)
         self.models_dir = Path(models_dir)

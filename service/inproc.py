@@ -30,7 +30,8 @@ class InprocService:
             scenarios_dir=s.scenarios_dir, models_dir=s.models_dir,
             model_default=s.model.default, loss_rates_file=s.model.loss_rates,
             models=ModelStore(s.model.intra_op_threads), metrics=self.metrics,
-            slot_ms=s.slot.slot_ms,
+            slot_ms=s.slot.slot_ms, kernels=s.kernels,
+            kernel_cache=s.kernel_cache,
         )
         # the slot path run once before the first plant (its first step as its thousandth)
         self.plants.warm_up(s.scenario, s.policy, s.model.path)

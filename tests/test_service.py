@@ -355,6 +355,23 @@ def test_cli_flags_override_environment(monkeypatch):
     assert s.state.every == 7 and s.security.token.get_secret_value() == "from-env"
 
 
+def test_a_bad_setting_refuses_the_start_in_one_line_naming_its_variable(monkeypatch, capsys):
+    from service.__main__ import main, settings_from
+
+    monkeypatch.setenv("WNCS_KERNELS", "bogus")
+    monkeypatch.setenv("WNCS_SLOT__BATCH_WINDOW", "0.9")
+    assert main(["--port", "0"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err == ["error: WNCS_KERNELS: Input should be 'numba' or 'numpy' (got 'bogus')",
+                   "error: WNCS_SLOT__BATCH_WINDOW: Input should be less than or equal to "
+                   "0.5 (got '0.9')"], err
+    monkeypatch.setenv("WNCS_KERNELS", "numpy")
+    monkeypatch.setenv("WNCS_KERNEL_CACHE", "/nonexistent/cache")
+    monkeypatch.delenv("WNCS_SLOT__BATCH_WINDOW")
+    s = settings_from([])
+    assert s.kernels == "numpy" and str(s.kernel_cache) == "/nonexistent/cache"
+
+
 def test_deadline_miss_is_reported_and_counted(client):
     client.put("/v1/plants/tight", json={"policy": "aoi_greedy+lqr", "slot_ms": 1e-6})
     rep = step(client, {"slot": 0, "csi": csi_rows(np.random.default_rng(12), D, L)},
