@@ -42,6 +42,7 @@ import numpy as np
 
 from benchmarks.zenoh_frames import Loop, service_threads_ns, stats
 from service.cluster import owner_by_rule
+from service.controller import BATCH_MAX_WAIT_NS
 from sim.paths import scenario_path
 from sim.service_proc import ServiceProcess, free_port, with_parent
 from sim.transports import ZenohTransport
@@ -333,9 +334,11 @@ def _window_text(a: dict) -> str:
     budget = f"{ms:g} ms slot budget" if ms else "the scenario's slot budget"
     if share <= 0:
         return f"the instances without a batch window (each drain of the queue a batch), {budget}"
+    wait_ms = min(share * (ms or load(scenario_path("L5-N5-M5")).slot_ms),
+                  BATCH_MAX_WAIT_NS / 1e6)
     return (f"the instances with a batch window of {share:g} of the plants' {budget} (an "
-            "instance waits for the uplinks of its other active plants, "
-            f"{min(share * (ms or 10.0), 5.0):g} ms at most)")
+            f"instance waits for the uplinks of its other active plants, {wait_ms:g} ms at "
+            "most)")
 
 
 def report(res: dict) -> str:

@@ -158,7 +158,6 @@ class ZenohFront:
         self._last_close: dict[str, int] = {}
         # the window's share of the budget, read once (the settings do not change)
         self._share = 0.0 if services is None else services.settings.slot.batch_window
-        self._windowed = self._share > 0  # else no receipt is kept
         self._expect: set[str] | None = None
         self._full: asyncio.Event | None = None
         # the plants with a closing in the inbox, and the receipt of its first (under _lock)
@@ -297,8 +296,8 @@ class ZenohFront:
                 self._inbox.append(item)
                 self._queued[plant] = queued + 1
                 self._queued_bytes += n_bytes
-                if (self._windowed and item[0] == "sample" and len(parts) == 3
-                        and parts[2] in _CLOSING):
+                if (self._share > 0 and item[0] == "sample" and len(parts) == 3
+                        and parts[2] in _CLOSING):  # receipts kept only with a window
                     self._last_close[plant] = item[-1]
                     self._closing_in.add(plant)
                     if self._first_close is None:

@@ -103,21 +103,23 @@ def _hungarian(W, drop, out, a, u, v, p, way, minv, used):
             out[j] = i
 
 
+def _hungarian_work(Dd, L):
+    """The workspace of :func:`_hungarian` for (Dd, L) weights, allocated once a caller."""
+    return (np.zeros((L + 1, Dd + 1)), np.zeros(L + 1), np.zeros(Dd + 1),
+            np.zeros(Dd + 1, np.int64), np.zeros(Dd + 1, np.int64), np.zeros(Dd + 1),
+            np.zeros(Dd + 1, np.bool_))
+
+
 def _match_all(W, drop, out):
     n, Dd, L = W.shape
-    a = np.zeros((L + 1, Dd + 1))
-    u = np.zeros(L + 1)
-    v = np.zeros(Dd + 1)
-    p = np.zeros(Dd + 1, np.int64)
-    way = np.zeros(Dd + 1, np.int64)
-    minv = np.zeros(Dd + 1)
-    used = np.zeros(Dd + 1, np.bool_)
+    a, u, v, p, way, minv, used = _hungarian_work(Dd, L)
     for k in range(n):
         _hungarian(W[k], drop, out[k], a, u, v, p, way, minv, used)
 
 
 if njit is not None:
     _hungarian = njit(cache=True)(_hungarian)
+    _hungarian_work = njit(cache=True)(_hungarian_work)
     _match_all = njit(cache=True)(_match_all)
 
 
@@ -202,13 +204,7 @@ def _simulate(mode, steps, terminal, plant_of, fut_of, ch_first, x0, xh0, P0, ao
     Mw = np.empty((N, N + 1))
     Pc = np.empty(K)
     tmp = np.empty(K)
-    ha = np.zeros((L + 1, Dd + 1))
-    hu = np.zeros(L + 1)
-    hv = np.zeros(Dd + 1)
-    hp = np.zeros(Dd + 1, np.int64)
-    hw = np.zeros(Dd + 1, np.int64)
-    hm = np.zeros(Dd + 1)
-    hus = np.zeros(Dd + 1, np.bool_)
+    ha, hu, hv, hp, hw, hm, hus = _hungarian_work(Dd, L)
     Hn = succ.shape[0]
     for e in range(n):
         b = plant_of[e]

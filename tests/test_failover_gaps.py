@@ -379,10 +379,20 @@ def _answered_again(drv, first, bound):
     return back, replies
 
 
-def test_a_router_restart_the_plants_keep_stepping_on_their_owners(tmp_path):
-    """The router goes and comes back on its address: every instance's session (and the
-    devices') reconnects, the plants step on at epoch 0 on their owners, and the standby,
-    cut off with everybody else, took nothing over."""
+def _steps_on(drv, last, epochs):
+    """Three more slots after ``last``: every plant answered at its epoch in ``epochs``."""
+    for s in range(last + 1, last + 4):
+        for p in drv.plants:
+            r = drv.slot(p, s)
+            assert r is not None and r["epoch"] == epochs[p]
+
+
+@pytest.mark.parametrize("restarts", [1, 3])
+def test_a_router_restart_the_plants_keep_stepping_on_their_owners(restarts):
+    """The router goes and comes back on its address (once, or three times in a row, each
+    return before the standby's grace for rejoining is over): every instance's session (and
+    the devices') reconnects, the plants step on at epoch 0 on their owners after each
+    return, and the standby, cut off with everybody else each time, took nothing over."""
     port = free_port()
     router = _router(port)
     drv = None
@@ -391,16 +401,15 @@ def test_a_router_restart_the_plants_keep_stepping_on_their_owners(tmp_path):
                 TestClient(_inst("b", port, standby=["a"],
                                  assign={"p1": "a", "p2": "b"})) as b:
             drv = _stepping(port, a, b)
-            router.close()
-            router = _router(port)
-            back, replies = _answered_again(drv, 3, 197)
-            assert set(back) == {"p1", "p2"}
-            assert all(r["epoch"] == 0 for r in replies)
-            last = max(s for s, _ in back.values())
-            for s in range(last + 1, last + 4):
-                for p in drv.plants:
-                    r = drv.slot(p, s)
-                    assert r is not None and r["epoch"] == 0
+            first = 3
+            for _ in range(restarts):
+                router.close()
+                router = _router(port)
+                back, replies = _answered_again(drv, first, 197)
+                assert set(back) == {"p1", "p2"}
+                assert all(r["epoch"] == 0 for r in replies)
+                first = max(s for s, _ in back.values()) + 1
+            _steps_on(drv, first - 1, {"p1": 0, "p2": 0})
             assert "p1" in a.app.state.svc.plants and "p1" not in b.app.state.svc.plants
             assert _made(b.app.state.svc.cluster.epochs) == {"p2": 0}
     finally:
@@ -430,38 +439,7 @@ def test_an_owner_gone_while_the_router_was_down_is_taken_over_once_the_standby_
             assert back.get("p1", (0, None))[1] == 1 and back.get("p2", (0, None))[1] == 0, back
             svc = b.app.state.svc
             assert "p1" in svc.plants and _made(svc.cluster.epochs) == {"p1": 1, "p2": 0}
-            last = max(s for s, _ in back.values())
-            for s in range(last + 1, last + 4):
-                for p in drv.plants:
-                    r = drv.slot(p, s)
-                    assert r is not None and r["epoch"] == back[p][1]
-    finally:
-        if drv is not None:
-            drv.close()
-        router.close()
-
-
-def test_a_flapping_router_the_standby_takes_nothing_over():
-    """The router goes and comes back three times, each time before the standby's grace
-    for rejoining is over: every plant answers again on its owner at epoch 0 after each
-    return, and the standby, which saw the owner's tokens go each time, took nothing."""
-    port = free_port()
-    router = _router(port)
-    drv = None
-    try:
-        with TestClient(_inst("a", port, assign={"p1": "a", "p2": "b"})) as a, \
-                TestClient(_inst("b", port, standby=["a"],
-                                 assign={"p1": "a", "p2": "b"})) as b:
-            drv = _stepping(port, a, b)
-            first = 3
-            for _ in range(3):
-                router.close()
-                router = _router(port)
-                back, replies = _answered_again(drv, first, 197)
-                assert set(back) == {"p1", "p2"} and all(r["epoch"] == 0 for r in replies)
-                first = max(s for s, _ in back.values()) + 1
-            assert "p1" in a.app.state.svc.plants and "p1" not in b.app.state.svc.plants
-            assert _made(b.app.state.svc.cluster.epochs) == {"p2": 0}
+            _steps_on(drv, max(s for s, _ in back.values()), {p: e for p, (_, e) in back.items()})
     finally:
         if drv is not None:
             drv.close()
