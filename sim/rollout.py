@@ -504,8 +504,16 @@ class RolloutPolicy:
         # the chosen candidate's estimated gain over the base (mean cost difference to it,
         # negated) and its standard error over the futures; 0 where the base is kept
         self.last_gain, self.last_gain_se = np.zeros(B), np.zeros(B)
+        # per plant: every candidate's channel vector (C, M+N) (-1: not scheduled; the base
+        # first) and its mean cost difference to the base over the futures and that
+        # difference's standard error (C,) (0 for the base); recorded, not used to decide
+        self.last_candidates = [(cands[b], np.zeros(len(cands[b])), np.zeros(len(cands[b])))
+                                for b in range(B)]
         if todo.size:
             chosen, gains = self._choose(obs, [cands[b] for b in todo], todo, H, terminal)
+            for b, (mean, se) in zip(todo, self._cand_stats, strict=True):
+                self.last_candidates[b] = (cands[b], np.concatenate([[0.0], mean]),
+                                           np.concatenate([[0.0], se]))
             for b, ch, g in zip(todo, chosen, gains, strict=True):
                 if ch is None:
                     continue
@@ -549,6 +557,7 @@ class RolloutPolicy:
             total = self._simulate_numpy(obs, plants, owner, ch_first, dr, H, terminal)
         total = total.reshape(len(owner), R)
         chosen, gains = [], []
+        self._cand_stats = []  # (mean, se) of every non-base candidate's difference, per plant
         start = 0
         for i, n in enumerate(n_c):
             tot = total[start: start + n]
@@ -557,6 +566,7 @@ class RolloutPolicy:
             se = diff.std(axis=1, ddof=1) / np.sqrt(R) if R > 1 else np.zeros_like(mean)
             with np.errstate(invalid="ignore"):  # k_se = inf on se = 0
                 score = np.nan_to_num(mean + self.k_se * se, nan=np.inf)
+            self._cand_stats.append((mean, se))
             k = int(np.argmin(score))
             chosen.append(cands[i][k + 1] if score[k] < 0 else None)
             gains.append((-float(mean[k]), float(se[k])))

@@ -13,9 +13,14 @@ from sim.paths import scenario_path  # noqa: E402
 from training import embedding  # noqa: E402
 from training.algos import obs_tensors  # noqa: E402
 from training.distil import (  # noqa: E402
+    candidate_scores,
+    candidate_width,
     com_logits,
     confident_labels,
+    cost_loss,
+    cost_targets,
     fit,
+    pad_candidates,
     pair_targets,
     with_control,
 )
@@ -146,3 +151,84 @@ def test_pairs_fit_is_a_function_of_its_seed():
         assert torch.equal(p1, p2)
     assert any(not torch.equal(p1, p3) for p1, p3 in zip(a.parameters(), c.parameters(),
                                                           strict=True))
+
+
+def test_cost_targets_softmin_in_units_of_the_slots_se():
+    inf = np.inf
+    diff = np.array([[0.0, -2.0, 1.0, inf],  # the base, two candidates, padding
+                     [0.0, inf, inf, inf],  # only the base: nothing to rank
+                     [0.0, -1.0, 3.0, inf]])
+    se = np.array([[0.0, 1.0, 3.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    q, w = cost_targets(diff, se, tau=0.5)
+    # slot 0: s = median(1, 3) = 2, τ·s = 1 → q ∝ e^{0}, e^{2}, e^{−1}, 0
+    e = np.exp([0.0, 2.0, -1.0])
+    np.testing.assert_allclose(q[0], np.append(e / e.sum(), 0.0))
+    assert w.tolist() == [1.0, 0.0, 0.0]  # slot 2: s = 0, no noise scale to rank on
+    np.testing.assert_allclose(q.sum(axis=1), 1.0)
+
+
+def test_cost_loss_and_its_gradient_by_hand():
+    """Two devices, two channels; candidates: device 0 on channel 0 (the base), device 1
+    on channel 1, both, neither, and a padding row. Score = the sum of the logits on the
+    candidate's pairs; ∂loss/∂logit(d, l) = Σ_c (p_c − q_c)·[candidate c puts d on l]."""
+    lg = torch.tensor([[[0.5, -1.0], [2.0, 0.3]]], dtype=torch.float64, requires_grad=True)
+    cand = np.array([[[0, -1], [-1, 1], [0, 1], [-1, -1], [-1, -1]]])
+    valid = np.array([[True, True, True, True, False]])
+    q = np.array([[0.1, 0.6, 0.2, 0.1, 0.0]])
+    loss = cost_loss(lg, cand, q, np.ones(1), valid)
+    s = np.array([0.5, 0.3, 0.8, 0.0])
+    p = np.exp(s) / np.exp(s).sum()
+    assert float(loss.detach()) == pytest.approx(-(q[0, :4] * np.log(p)).sum(), rel=1e-12)
+    loss.backward()
+    g = p - q[0, :4]
+    expect = np.array([[g[0] + g[2], 0.0], [0.0, g[1] + g[2]]])
+    np.testing.assert_allclose(lg.grad.numpy()[0], expect, rtol=1e-12, atol=1e-15)
+    # a slot of weight 0 adds nothing
+    two = cost_loss(lg.detach().expand(2, -1, -1), np.repeat(cand, 2, 0),
+                    np.repeat(q, 2, 0), np.array([1.0, 0.0]), np.repeat(valid, 2, 0))
+    assert float(two) == pytest.approx(float(loss.detach()), rel=1e-12)
+
+
+def test_pad_candidates_keeps_the_base_first_and_marks_the_padding():
+    last = [(np.array([[0, -1, 1]]), np.zeros(1), np.zeros(1)),
+            (np.array([[0, -1, 1], [1, 0, -1]]), np.array([0.0, -3.0]), np.array([0.0, 1.5]))]
+    ch, diff, se = pad_candidates(last, candidate_width("toggle", 3))
+    assert ch.shape == (2, 4, 3) and (ch[0, 1:] == -1).all()
+    assert diff[0].tolist() == [0.0, np.inf, np.inf, np.inf]
+    assert diff[1, :2].tolist() == [0.0, -3.0] and se[1, 1] == 1.5
+
+
+def cost_fitted(seed, steps):
+    """The ``cost`` fit on states where candidate 1 (actuator 0 on its best usable channel,
+    out of its turn) is estimated 4 se better than the base (nothing) and candidate 2
+    (sensor 0 on channel 0) 4 se worse."""
+    net, gain = actor("follow", seed=2)
+    n = 64
+    o = states(n, seed=7)
+    kap = embedding.kappa(SC, o.csi)
+    a0 = SC.M
+    cand = np.full((n, 1 + SC.D, SC.D), -1, dtype=np.int16)
+    cand[:, 1, a0] = kap[:, a0].argmax(axis=1)
+    cand[:, 2, 0] = 0
+    diff = np.full((n, 1 + SC.D), np.inf)
+    diff[:, :3] = [0.0, -4.0, 4.0]
+    se = np.zeros_like(diff)
+    se[:, 1:3] = 1.0
+    D_e = np.zeros((n, SC.D, SC.L), dtype=bool)
+    D_e[np.arange(n), a0, cand[:, 1, a0]] = True
+    data = {"x_hat": o.x_hat, "P": o.P, "u_prev": o.u_prev, "csi": o.csi, "aoi": o.aoi,
+            "expert": D_e, "mask": D_e[:, SC.M:].any(axis=2), "target": np.zeros_like(kap),
+            "cand": cand, "cand_diff": diff, "cand_se": se}
+    fit(net, data, gain, SC, steps=steps, lr=2e-2, batch=64, seed=seed, loss_kind="cost",
+        tau=1.0)
+    return net, o, cand
+
+
+def test_cost_fit_ranks_the_cheapest_candidate_first_and_is_a_function_of_its_seed():
+    net, o, cand = cost_fitted(seed=1, steps=60)
+    with torch.no_grad():
+        sc = candidate_scores(com_logits(net, **obs_tensors(o, True)), cand[:, :3]).numpy()
+    assert (sc.argmax(axis=1) == 1).mean() > 0.9
+    a, b = cost_fitted(seed=3, steps=3)[0], cost_fitted(seed=3, steps=3)[0]
+    for p1, p2 in zip(a.parameters(), b.parameters(), strict=True):
+        assert torch.equal(p1, p2)

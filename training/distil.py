@@ -16,8 +16,16 @@ the aggregated labels (``--loss``):
   the expert's matching per device: 1 on the usable pairs of a device it schedules, 0 on
   the pairs of one it leaves out, so a device the expert schedules out of its turn is
   pushed all the way past the matching's threshold rather than tenfold;
-- a_ctrl: sa_lqr over the expert's actuator set, on those actuators (with ``pairs``
-  only in the states where the actor's own actuator mask is that set).
+- ``cost``: cross-entropy between a distribution over the slot's candidate matchings (the
+  base's and its neighbourhood, sim.rollout) and the actor's: the target is the softmin of
+  the expert's estimated cost differences to the base, at a temperature ``--tau`` times
+  the slot's median standard error of those differences, so a candidate k se better than
+  another gets e^{k/τ} times its weight and candidates within the noise share it; the
+  actor's score of a candidate is the sum of its scheduling logits on the candidate's
+  (device, channel) pairs, the log-likelihood of that pair set under independent
+  Bernoulli pairs (up to a constant common to the candidates);
+- a_ctrl: sa_lqr over the expert's actuator set, on those actuators (with ``pairs`` and
+  ``cost`` only in the states where the actor's own actuator mask is that set).
 
 ``--control follow`` gives the actor the ``follow`` control output (training.policies):
 the commands are sa_lqr over the actuators its scheduling branch marks instead of the
@@ -37,6 +45,7 @@ import copy
 import json
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +70,68 @@ from .reexport import rebuild
 DISTIL_EPISODE0 = 4_000_000  # TRAIN-purpose episode ids of the distillation's own data
 PUSH = 10.0  # the factor a device's a_com is pushed by where the expert disagrees
 KEYS = ("x_hat", "P", "u_prev", "csi", "aoi")
-LOSSES = ("push", "pairs")
+LOSSES = ("push", "pairs", "cost")
+
+
+def candidate_width(neighbourhood: str, D: int) -> int:
+    """The most candidates of one slot (sim.rollout's neighbourhoods): the stored width."""
+    return {"base": 1, "toggle": 1 + D, "pairs": 1 + D + D * (D - 1) // 2}[neighbourhood]
+
+
+def pad_candidates(last_candidates, width: int):
+    """(channel vectors (B, C, M+N) int16, -1 also as padding; mean cost difference to the
+    base (B, C), +inf on the padding; its standard error (B, C)) of a slot's candidates."""
+    B, D = len(last_candidates), last_candidates[0][0].shape[1]
+    ch = np.full((B, width, D), -1, dtype=np.int16)
+    diff = np.full((B, width), np.inf)
+    se = np.zeros((B, width))
+    for b, (c, m, s) in enumerate(last_candidates):
+        n = len(c)
+        ch[b, :n], diff[b, :n], se[b, :n] = c, m, s
+    return ch, diff, se
+
+
+def cost_targets(diff, se, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """(target (S, C), slot weight (S,)) of the ``cost`` loss: per slot the softmin of the
+    candidates' mean cost differences at temperature τ·s, s the median standard error of
+    the non-base candidates' differences (robust to one candidate whose loop runs away);
+    the padding (diff = +inf) gets 0. Weight 1 on the slots with at least two candidates
+    and s > 0, else 0 (nothing to rank)."""
+    valid = np.isfinite(diff)
+    n = valid.sum(axis=1)
+    other = valid.copy()
+    other[:, 0] = False
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN: a slot of one candidate
+        s = np.nan_to_num(np.nanmedian(np.where(other, se, np.nan), axis=1), nan=0.0)
+    ok = (n > 1) & (s > 0)
+    z = np.where(valid, -np.where(valid, diff, 0.0) / (tau * np.where(ok, s, 1.0))[:, None],
+                 -np.inf)
+    z = z - z.max(axis=1, keepdims=True)
+    q = np.exp(z)
+    q /= q.sum(axis=1, keepdims=True)
+    return q, ok.astype(np.float64)
+
+
+def candidate_scores(logits, cand):
+    """The actor's score (S, C) of each candidate: the sum of its scheduling logits (S, M+N,
+    L) on the candidate's (device, channel) pairs (cand (S, C, M+N), -1: not scheduled)."""
+    c = torch.as_tensor(np.asarray(cand, dtype=np.int64))
+    on = (c >= 0).to(logits.dtype)
+    lg = logits[:, None].expand(-1, c.shape[1], -1, -1)
+    picked = lg.gather(3, c.clamp(min=0)[..., None]).squeeze(-1)  # (S, C, M+N)
+    return (picked * on).sum(dim=2)
+
+
+def cost_loss(logits, cand, q, w, valid):
+    """Σ_slots w · CE(q, softmax(scores over the slot's candidates)) / Σ w, the softmax
+    over the ``valid`` (S, C) candidates (the padding left out)."""
+    q, w = torch.as_tensor(q, dtype=logits.dtype), torch.as_tensor(w, dtype=logits.dtype)
+    sc = candidate_scores(logits, cand)
+    pad = ~torch.as_tensor(np.asarray(valid, dtype=bool))
+    sc = sc.masked_fill(pad, -torch.inf)
+    logp = torch.log_softmax(sc, dim=1).masked_fill(pad, 0.0)
+    return -(w * (q * logp).sum(dim=1)).sum() / w.sum().clamp(min=1.0)
 
 
 def expert_targets(a_com, D_s, D_e, M: int) -> tuple[np.ndarray, np.ndarray]:
@@ -103,7 +173,9 @@ def collect(actor, algo, expert, sc, seed: int, episodes, expert_acts: bool) -> 
     student = ActorPolicy(actor, sc, algo)
     student.reset(env.policy_rngs())
     expert.reset(env.policy_rngs())
-    data = {k: [] for k in KEYS + ("target", "mask", "expert", "base", "gain", "gain_se")}
+    data = {k: [] for k in KEYS + ("target", "mask", "expert", "base", "gain", "gain_se",
+                                   "cand", "cand_diff", "cand_se")}
+    width = candidate_width(expert.neighbourhood, sc.D)
     for _ in range(env.horizon):
         D_e, u_e = expert.act(obs)
         D_s, u_s = student.act(obs)
@@ -118,6 +190,9 @@ def collect(actor, algo, expert, sc, seed: int, episodes, expert_acts: bool) -> 
         data["base"].append(np.asarray(expert.last_base, dtype=bool))
         data["gain"].append(expert.last_gain.copy())
         data["gain_se"].append(expert.last_gain_se.copy())
+        for k, v in zip(("cand", "cand_diff", "cand_se"),
+                        pad_candidates(expert.last_candidates, width), strict=True):
+            data[k].append(v)
         D, u = (D_e, u_e) if expert_acts else (D_s, u_s)
         obs, info, _ = env.step(D, u)
         expert.observe(D, info["delivered"])
@@ -133,10 +208,11 @@ def confident_labels(data, min_z: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit(actor, data, subset_gain, sc, steps: int, lr: float, batch: int, seed: int,
-        loss_kind: str = "push", min_z: float = 0.0) -> float:
-    """Adam on the cloning loss (``push`` or ``pairs``, module docstring) over the
-    aggregated labels (``pairs``: the expert's decisions of at least ``min_z`` standard
-    errors of gain, :func:`confident_labels`); the last 100 steps' mean loss."""
+        loss_kind: str = "push", min_z: float = 0.0, tau: float = 1.0) -> float:
+    """Adam on the cloning loss (``push``, ``pairs`` or ``cost``, module docstring) over
+    the aggregated labels (``pairs``: the expert's decisions of at least ``min_z`` standard
+    errors of gain, :func:`confident_labels`; ``cost``: the softmin target of temperature
+    ``tau``, :func:`cost_targets`); the last 100 steps' mean loss."""
     gen = np.random.default_rng(seed)
     opt = torch.optim.Adam(actor.parameters(), lr=lr)
     n = len(data["target"])
@@ -145,6 +221,9 @@ def fit(actor, data, subset_gain, sc, steps: int, lr: float, batch: int, seed: i
         data = {**data, "expert": D_all, "mask": mask_all}
     u_t_all = subset_gain(data["x_hat"], data["mask"])
     kap_all = success_weights(sc, data["csi"])
+    if loss_kind == "cost":
+        q_all, w_all = cost_targets(data["cand_diff"], data["cand_se"], tau)
+        valid_all = np.isfinite(data["cand_diff"])
     losses = []
     actor.train()
     for _ in range(steps):
@@ -154,12 +233,16 @@ def fit(actor, data, subset_gain, sc, steps: int, lr: float, batch: int, seed: i
         inputs = obs_tensors(obs, actor.use_aoi)
         a_com, a_ctrl = actor(**inputs)
         m = torch.from_numpy(data["mask"][idx].astype(np.float32))
-        if loss_kind == "pairs":
-            tgt, w = (torch.from_numpy(v.astype(np.float32))
-                      for v in pair_targets(data["expert"][idx], kap_all[idx]))
-            bce = torch.nn.functional.binary_cross_entropy_with_logits(
-                com_logits(actor, **inputs), tgt, reduction="none")
-            loss = (w * bce).sum() / w.sum()
+        if loss_kind in ("pairs", "cost"):
+            if loss_kind == "pairs":
+                tgt, w = (torch.from_numpy(v.astype(np.float32))
+                          for v in pair_targets(data["expert"][idx], kap_all[idx]))
+                bce = torch.nn.functional.binary_cross_entropy_with_logits(
+                    com_logits(actor, **inputs), tgt, reduction="none")
+                loss = (w * bce).sum() / w.sum()
+            else:
+                loss = cost_loss(com_logits(actor, **inputs), data["cand"][idx],
+                                 q_all[idx], w_all[idx], valid_all[idx])
             if actor.control_output == "follow":  # the commands only where they will apply
                 same = (actor.follow_mask(a_com, inputs["csi"]) == m).all(dim=1)
                 m = m * same[:, None].float()
@@ -209,6 +292,9 @@ def main(argv=None) -> int:
     ap.add_argument("--eval-episodes", type=int, default=100)
     ap.add_argument("--loss", default="pairs", choices=LOSSES,
                     help="the a_com cloning loss (module docstring)")
+    ap.add_argument("--tau", type=float, default=1.0,
+                    help="cost: the softmin temperature, in units of each slot's median "
+                         "standard error of the candidates' cost differences")
     ap.add_argument("--min-z", type=float, default=0.0,
                     help="pairs: clone the expert only where its estimated gain is at least "
                          "this many standard errors, the base elsewhere")
@@ -274,7 +360,7 @@ def main(argv=None) -> int:
         data = new if data is None else {k: np.concatenate([data[k], new[k]]) for k in data}
         t1 = time.perf_counter()
         loss = fit(actor, data, gains.subset_gain, sc, a.steps, a.lr, a.batch, a.seed + it,
-                   a.loss, a.min_z)
+                   a.loss, a.min_z, a.tau)
         J, d, se = score(validate(actor))
         if d < best[0]:
             best = (d, copy.deepcopy(actor.state_dict()), it)
