@@ -12,8 +12,9 @@ with ``--plants-per-instance K``, a fixed share (K, 2K and 4K plants over 1, 2 a
 instances: how a site grows); a configuration in both is one cluster. Plants of L5-N5-M5
 with the policy ``gca``, created through the cluster's first instance (the 307s followed)
 and driven over the router by key, in aggregated JSON frames, in lock-step rounds (every
-plant's uplink sent, then every downlink awaited). The clusters take turns window by
-window, so that all see the same machine. One sample a window: the CPU of the cluster's
+plant's uplink encoded, then all published back to back, as a slot's devices send at its
+start, then every downlink awaited). The clusters take turns window by window, so that all
+see the same machine. One sample a window: the CPU of the cluster's
 instances (the sum of their threads' run time, /proc/PID/task/*/schedstat) over its
 plant-slots, and the router's CPU over the messages it routed (one uplink and one downlink
 a plant-slot). Each table's efficiency is against its own 1-instance cluster of the same
@@ -195,8 +196,11 @@ def run(plants: int, windows: int, rounds: int, policy: str = "gca",
             s0, r0, d0 = _cpu_ns(pids), _cpu_ns([c["router"]]), time.process_time_ns()
             for _ in range(rounds):
                 t0 = time.perf_counter()
-                for pid, body in zip(ids, loop.bodies(), strict=True):
-                    tr.send(pid, body)
+                # a slot's uplinks leave together, as a slot's devices send at its start:
+                # encoded first, then published back to back
+                frames = [tr.frame(body) for body in loop.bodies()]
+                for pid, payload in zip(ids, frames, strict=True):
+                    tr.send_frame(pid, payload)
                 replies = []
                 for pid in ids:
                     try:
@@ -352,9 +356,10 @@ def report(res: dict) -> str:
         f"`{res['command']}` ({res['machine']}; {res['when']}; commit {res.get('commit')}; "
         f"load average before the run {res.get('loadavg', '?')}, after it "
         f"{res.get('loadavg_after', '?')}). Plants of L5-N5-M5 (`{a['policy']}`), "
-        f"{a['windows']} windows of {a['rounds']} lock-step rounds each, the clusters "
-        "taking turns window by window; aggregated JSON frames over one router a cluster, "
-        f"on loopback; {_window_text(a)}. Medians over the windows (p99 beside). Service "
+        f"{a['windows']} windows of {a['rounds']} lock-step rounds each (a round's "
+        "uplinks encoded, then published back to back), the clusters taking turns window "
+        "by window; aggregated JSON frames over one router a cluster, on loopback; "
+        f"{_window_text(a)}. Medians over the windows (p99 beside). Service "
         "CPU: the run time of the instances' own threads (/proc/PID/task/*/schedstat). "
         "The efficiency of a row: its plant-slots per service CPU-second over those of the "
         "table's 1-instance row, both from this run.",
