@@ -44,6 +44,7 @@ import numpy as np
 from benchmarks.zenoh_frames import Loop, service_threads_ns, stats
 from service.cluster import owner_by_rule
 from service.controller import BATCH_MAX_WAIT_NS
+from sim.load import _steal_ms
 from sim.paths import scenario_path
 from sim.service_proc import ServiceProcess, free_port, with_parent
 from sim.transports import ZenohTransport
@@ -105,6 +106,13 @@ def _batches(urls) -> tuple[float, float]:
             elif line.startswith("wncs_step_batch_size_count"):
                 count += float(line.split()[-1])
     return total, count
+
+
+def _steal_text(res: dict) -> str:
+    if res.get("steal_ms") is None:
+        return ""
+    return (f"; hypervisor steal {res['steal_ms']:.0f} ms of CPU over the run's "
+            f"{res['wall_s']:.0f} s on {os.cpu_count()} CPUs (/proc/stat)")
 
 
 def _loadavg() -> str:
@@ -355,7 +363,8 @@ def report(res: dict) -> str:
         "",
         f"`{res['command']}` ({res['machine']}; {res['when']}; commit {res.get('commit')}; "
         f"load average before the run {res.get('loadavg', '?')}, after it "
-        f"{res.get('loadavg_after', '?')}). Plants of L5-N5-M5 (`{a['policy']}`), "
+        f"{res.get('loadavg_after', '?')}{_steal_text(res)}). "
+        f"Plants of L5-N5-M5 (`{a['policy']}`), "
         f"{a['windows']} windows of {a['rounds']} lock-step rounds each (a round's "
         "uplinks encoded, then published back to back), the clusters taking turns window "
         "by window; aggregated JSON frames over one router a cluster, on loopback; "
@@ -515,10 +524,14 @@ def main(argv=None) -> int:
            "loadavg": _loadavg(),
            "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python "
            f"{platform.python_version()}"}
+    steal0, t0 = _steal_ms(), time.perf_counter()
     res["clusters"] = run(a.plants, a.windows, a.rounds, a.policy,
                           per_instance=a.plants_per_instance,
                           batch_windows=a.batch_window, slot_ms=a.slot_ms)
+    steal1 = _steal_ms()
     res["loadavg_after"] = _loadavg()
+    res["wall_s"] = time.perf_counter() - t0
+    res["steal_ms"] = None if steal0 is None or steal1 is None else steal1 - steal0
     text = report(res)
     print(text)
     if a.out:
