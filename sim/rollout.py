@@ -10,6 +10,10 @@ candidate replaces the base matching only when its mean cost difference plus ``k
 standard errors is below zero; otherwise the base matching is kept. Commands are the
 base controller's (sa_lqr over the candidate's actuator set).
 
+``act(obs, anchor=D)`` builds the candidates around another matching D instead (a learned
+actor's own, for its distillation): D is then the candidate the others are scored against
+and kept when none clears the bar; the simulated slots after the decision stay the base's.
+
 It uses the scenario's true transition matrices, which a deployed controller does not
 know, and it does not fit in a slot: it is a reference row and a teacher, not a
 controller for the service. Everything is batched over plants × candidates × futures in
@@ -454,16 +458,30 @@ class RolloutPolicy:
         h = np.searchsorted(self.sc.gains, g)
         return np.clip(h, 0, len(self.sc.gains) - 1)
 
-    def candidates(self, obs, D0):
-        """Candidate channel vectors per plant: list of (C_b, M+N) int arrays, the base
-        matching first, duplicates removed."""
+    def base_weights(self, obs):
+        """The base scheduler's matching weights (B, M+N, L): its device weight times the
+        success probability of each (device, channel) pair."""
+        return self.device_weights(obs)[:, :, None] * self._succ[self._h_of(obs.csi)]
+
+    def anchor_weights(self, obs, anchor):
+        """Default matching weights around an ``anchor`` matching (B, M+N, L) bool given
+        without its own: the base's weights scaled below 1, plus 1 on the anchor's pairs."""
+        W = self.base_weights(obs)
+        return W / (W.max(axis=(1, 2), keepdims=True) + 1.0) + np.asarray(anchor, float)
+
+    def candidates(self, obs, D0, weights=None):
+        """Candidate channel vectors per plant: list of (C_b, M+N) int arrays, the matching
+        D0 first, duplicates removed. The toggles are best matchings of ``weights`` (B, M+N,
+        L) with one device (or two) forced in or out; by default the base's weights
+        (:meth:`base_weights`), whose matching D0 is."""
         sc = self.sc
         B = D0.shape[0]
         ch0 = np.where(D0.any(axis=2), D0.argmax(axis=2), -1)
         if self.neighbourhood == "base":
             return [ch0[b: b + 1] for b in range(B)]
         succ = self._succ[self._h_of(obs.csi)]  # (B, D, L)
-        W = self.device_weights(obs)[:, :, None] * succ
+        W = (self.device_weights(obs)[:, :, None] * succ if weights is None
+             else np.asarray(weights, dtype=np.float64))
         big = 1e6 * (W.max(axis=(1, 2)) + 1.0)  # (B,)
         usable = succ >= 0.5
         sched = ch0 >= 0
@@ -486,11 +504,26 @@ class RolloutPolicy:
             out.append(allc[np.sort(first)])  # index 0 (the base) is always first
         return out
 
-    def act(self, obs):
+    def act(self, obs, anchor=None, anchor_weights=None):
+        """The decision of every plant. With ``anchor`` (B, M+N, L) bool, the candidates
+        are built around that matching instead of the base's: it is candidate 0 (what the
+        others are scored against and what is kept when none clears the bar), the toggles
+        are best matchings of ``anchor_weights`` (B, M+N, L; the weights whose matching the
+        anchor is, e.g. a learned actor's κ ⊙ a_com; default :meth:`anchor_weights`) with
+        a device forced in or out. The simulated slots after the decision are the base's
+        either way."""
         t0 = time.process_time()
         D0, u0 = self.base.act(obs)
         self.last_base = D0  # the base's own matching of this slot (for a cloning target)
-        cands = self.candidates(obs, D0)
+        W = None
+        if anchor is not None:
+            D0 = np.asarray(anchor, dtype=bool)
+            W = (self.anchor_weights(obs, D0) if anchor_weights is None
+                 else np.asarray(anchor_weights, dtype=np.float64))
+            am = D0[:, self.sc.M:].any(axis=2)
+            u0 = np.where(am, self.gain(obs.x_hat, am), 0.0)
+        self.last_anchor = D0  # candidate 0: the base's matching, or the anchor
+        cands = self.candidates(obs, D0, W)
         B = D0.shape[0]
         t = int(obs.t[0])
         H = self.H
@@ -504,9 +537,10 @@ class RolloutPolicy:
         # the chosen candidate's estimated gain over the base (mean cost difference to it,
         # negated) and its standard error over the futures; 0 where the base is kept
         self.last_gain, self.last_gain_se = np.zeros(B), np.zeros(B)
-        # per plant: every candidate's channel vector (C, M+N) (-1: not scheduled; the base
-        # first) and its mean cost difference to the base over the futures and that
-        # difference's standard error (C,) (0 for the base); recorded, not used to decide
+        # per plant: every candidate's channel vector (C, M+N) (-1: not scheduled; the base,
+        # or the anchor, first) and its mean cost difference to candidate 0 over the futures
+        # and that difference's standard error (C,) (0 for candidate 0); recorded, not used
+        # to decide
         self.last_candidates = [(cands[b], np.zeros(len(cands[b])), np.zeros(len(cands[b])))
                                 for b in range(B)]
         if todo.size:

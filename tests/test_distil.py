@@ -15,6 +15,7 @@ from training.algos import obs_tensors  # noqa: E402
 from training.distil import (  # noqa: E402
     candidate_scores,
     candidate_width,
+    collect,
     com_logits,
     confident_labels,
     cost_loss,
@@ -232,3 +233,44 @@ def test_cost_fit_ranks_the_cheapest_candidate_first_and_is_a_function_of_its_se
     a, b = cost_fitted(seed=3, steps=3)[0], cost_fitted(seed=3, steps=3)[0]
     for p1, p2 in zip(a.parameters(), b.parameters(), strict=True):
         assert torch.equal(p1, p2)
+
+
+def test_collect_anchored_at_the_actor_ranks_the_actors_own_matching():
+    """With ``anchor="actor"`` candidate 0 of every labelled state is the actor's own
+    matching there (its max-weight matching of κ ⊙ a_com), recorded as the reference of
+    the expert's gains, and the expert's choice is never estimated worse than it; with
+    ``"base"`` candidate 0 is alt_aoi's matching, which the random-branch actor departs
+    from."""
+    from sim.rollout import RolloutPolicy
+    from training.algos import ActorPolicy, make_algorithm
+    from training.config import TrainConfig
+
+    net, _ = actor("follow", seed=4)
+    with torch.no_grad():  # a scheduling branch that departs from the alt prior
+        net.com_branch[-1].weight.normal_(0.0, 3.0)
+        net.com_branch[-1].bias.normal_(0.0, 10.0)
+    algo = make_algorithm(TrainConfig(algo="gca"))
+    lr = load_loss_rates(SC)
+    out = {}
+    for anchor in ("actor", "base"):
+        expert = RolloutPolicy(SC, lr, base="alt_aoi+sa_lqr", horizon=1, futures=4,
+                               neighbourhood="toggle")
+        out[anchor] = collect(net, algo, expert, SC, 0, np.arange(1), expert_acts=True,
+                              anchor=anchor)
+    for anchor, data in out.items():
+        o = Observation(t=np.zeros(len(data["x_hat"]), dtype=np.int64),
+                        **{k: data[k] for k in ("x_hat", "P", "u_prev", "csi", "aoi")})
+        D_s, _ = ActorPolicy(net, SC, algo).act(o)
+        ch_s = np.where(D_s.any(axis=2), D_s.argmax(axis=2), -1)
+        ch0 = data["cand"][:, 0]
+        assert (data["cand_diff"][:, 0] == 0).all()
+        ch_e = np.where(data["expert"].any(axis=2), data["expert"].argmax(axis=2), -1)
+        hit = (data["cand"] == ch_e[:, None]).all(axis=2)  # the choice is a candidate ...
+        assert hit.any(axis=1).all()
+        k = hit.argmax(axis=1)  # ... of estimated difference ≤ 0 to candidate 0
+        assert (data["cand_diff"][np.arange(len(k)), k] <= 0).all()
+        if anchor == "actor":
+            assert (ch0 == ch_s).all() and (data["base"] == D_s).all()
+            assert (k > 0).any()
+        else:
+            assert (ch0 != ch_s).any(axis=1).mean() > 0.2

@@ -120,3 +120,50 @@ def test_reported_gain_clears_the_bar_where_the_base_is_replaced(l5):
         obs, info, _ = env.step(D, u)
         pol.observe(D, info["delivered"])
     assert changed > 0
+
+
+def test_anchored_candidates_around_the_base_match_todays_and_others_never_lose(l5):
+    """Anchored at the base's own matching and weights the candidates, their scores and the
+    decision are today's; anchored at another matching (a max-weight matching of random
+    weights), that matching is candidate 0, and the decision is it or a candidate whose
+    estimated cost difference to it, plus k_se standard errors, is below 0."""
+    sc, lr = l5
+    kw = dict(base="alt_aoi+sa_lqr", horizon=2, futures=4, neighbourhood="toggle", k_se=1.0)
+    today, anchored, other = (RolloutPolicy(sc, lr, **kw) for _ in range(3))
+    B = 3
+    env = BatchedEnv(sc, B, 100)
+    obs = env.reset(0, np.arange(B))
+    for p in (today, anchored, other):
+        p.reset([np.random.default_rng(b) for b in range(B)])
+    gen = np.random.default_rng(11)
+    moved = changed = 0
+    for _ in range(10):
+        D, u = today.act(obs)
+        Da, ua = anchored.act(obs, anchor=today.last_base,
+                              anchor_weights=anchored.base_weights(obs))
+        assert (Da == D).all() and np.array_equal(ua, u)
+        for (c1, m1, s1), (c2, m2, s2) in zip(today.last_candidates,
+                                              anchored.last_candidates, strict=True):
+            assert np.array_equal(c1, c2) and np.array_equal(m1, m2) and np.array_equal(s1, s2)
+        Wr = gen.random((B, sc.D, sc.L)) * other.base_weights(obs).clip(0.0, 1.0)
+        ch = match_channels(Wr)
+        A = np.zeros((B, sc.D, sc.L), dtype=bool)
+        for b in range(B):
+            idx = np.flatnonzero(ch[b] >= 0)
+            A[b, idx, ch[b, idx]] = True
+        Do, uo = other.act(obs, anchor=A, anchor_weights=Wr)
+        assert (other.last_anchor == A).all() and (other.last_base == today.last_base).all()
+        for b, (c, m, s) in enumerate(other.last_candidates):
+            assert np.array_equal(c[0], ch[b]) and m[0] == 0.0 and s[0] == 0.0
+            got = np.where(Do[b].any(axis=1), Do[b].argmax(axis=1), -1)
+            k = int(np.flatnonzero((c == got).all(axis=1))[0])  # the decision is a candidate
+            if k:
+                assert m[k] + s[k] < 0.0 and other.last_gain[b] == pytest.approx(-m[k])
+                changed += 1
+            moved += int(not np.array_equal(ch[b], today.last_candidates[b][0][0]))
+        mask = Do[:, sc.M:].any(axis=2)
+        np.testing.assert_allclose(uo, np.where(mask, other.gain(obs.x_hat, mask), 0.0))
+        obs, info, _ = env.step(D, u)
+        for p in (today, anchored, other):
+            p.observe(D, info["delivered"])
+    assert moved > 10 and changed > 0  # the anchor is not the base's, and is improved on

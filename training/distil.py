@@ -27,6 +27,13 @@ the aggregated labels (``--loss``):
 - a_ctrl: sa_lqr over the expert's actuator set, on those actuators (with ``pairs`` and
   ``cost`` only in the states where the actor's own actuator mask is that set).
 
+``--anchor actor`` builds the expert's candidates around the current actor's own matching in
+every visited state (its max-weight matching of κ ⊙ a_com, with toggles of that weight
+matrix; sim.rollout ``act(obs, anchor=…)``) instead of the base's, in every iteration (the
+expert-played first one included), so the ranked set holds what the actor does; the
+cost differences, gains and the ``base`` fallback of ``--min-z`` are then against the
+actor's matching.
+
 ``--control follow`` gives the actor the ``follow`` control output (training.policies):
 the commands are sa_lqr over the actuators its scheduling branch marks instead of the
 warm start's (``turns``: alt_aoi's turns), so a matching that departs from the turns is
@@ -57,7 +64,7 @@ from sim.env import TRAIN, BatchedEnv
 from sim.evaluate import _se, evaluate_policy, paired
 from sim.onnx_policy import OnnxPolicy
 from sim.rollout import BASES, NEIGHBOURHOODS, RolloutPolicy
-from wncs.mappings import success_weights
+from wncs.mappings import knowledge, success_weights
 from wncs.policies import Observation, make_policy
 
 from .algos import ActorPolicy, make_algorithm, obs_tensors
@@ -71,6 +78,7 @@ DISTIL_EPISODE0 = 4_000_000  # TRAIN-purpose episode ids of the distillation's o
 PUSH = 10.0  # the factor a device's a_com is pushed by where the expert disagrees
 KEYS = ("x_hat", "P", "u_prev", "csi", "aoi")
 LOSSES = ("push", "pairs", "cost")
+ANCHORS = ("base", "actor")
 
 
 def candidate_width(neighbourhood: str, D: int) -> int:
@@ -166,8 +174,13 @@ def com_logits(actor, x_hat, P, u_prev, csi, aoi=None):
     return logits.reshape((-1,) + actor.com)
 
 
-def collect(actor, algo, expert, sc, seed: int, episodes, expert_acts: bool) -> dict:
-    """Play the episodes (expert or actor acting) and label every state with the expert."""
+def collect(actor, algo, expert, sc, seed: int, episodes, expert_acts: bool,
+            anchor: str = "base") -> dict:
+    """Play the episodes (expert or actor acting) and label every state with the expert;
+    ``anchor`` ``actor``: the expert's candidates around the actor's own matching (``base``
+    then records that matching, the one the expert's gains are measured against)."""
+    if anchor not in ANCHORS:
+        raise ValueError(f"anchor must be one of {ANCHORS}, not {anchor!r}")
     env = BatchedEnv(sc, len(episodes), 100)
     obs = env.reset(seed, episodes, TRAIN)
     student = ActorPolicy(actor, sc, algo)
@@ -177,17 +190,21 @@ def collect(actor, algo, expert, sc, seed: int, episodes, expert_acts: bool) -> 
                                    "cand", "cand_diff", "cand_se")}
     width = candidate_width(expert.neighbourhood, sc.D)
     for _ in range(env.horizon):
-        D_e, u_e = expert.act(obs)
         D_s, u_s = student.act(obs)
         with torch.no_grad():
             a_com = actor(**obs_tensors(obs, actor.use_aoi))[0].double().numpy()
+        if anchor == "actor":
+            kap = knowledge(algo.cfg.knowledge, sc, obs.csi)
+            D_e, u_e = expert.act(obs, anchor=D_s, anchor_weights=a_com * kap)
+        else:
+            D_e, u_e = expert.act(obs)
         q, m = expert_targets(a_com, D_s, D_e, sc.M)
         for k in KEYS:
             data[k].append(np.array(getattr(obs, k)))
         data["target"].append(q)
         data["mask"].append(m)
         data["expert"].append(np.asarray(D_e, dtype=bool))
-        data["base"].append(np.asarray(expert.last_base, dtype=bool))
+        data["base"].append(np.asarray(expert.last_anchor, dtype=bool))
         data["gain"].append(expert.last_gain.copy())
         data["gain_se"].append(expert.last_gain_se.copy())
         for k, v in zip(("cand", "cand_diff", "cand_se"),
@@ -301,6 +318,9 @@ def main(argv=None) -> int:
     ap.add_argument("--control", default="keep", choices=("keep", "follow"),
                     help="keep the warm start's control output, or command the actuators "
                          "the scheduling branch marks (follow)")
+    ap.add_argument("--anchor", default="base", choices=ANCHORS,
+                    help="build the expert's candidates around the base's matching or the "
+                         "current actor's own (module docstring)")
     ap.add_argument("--resume", action="store_true")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -356,7 +376,8 @@ def main(argv=None) -> int:
     for it in range(it0 + 1, a.iterations + 1):
         t0 = time.perf_counter()
         eps = DISTIL_EPISODE0 + (it - 1) * a.episodes + np.arange(a.episodes)
-        new = collect(actor, algo, expert, sc, a.seed, eps, expert_acts=(it == 1))
+        new = collect(actor, algo, expert, sc, a.seed, eps, expert_acts=(it == 1),
+                      anchor=a.anchor)
         data = new if data is None else {k: np.concatenate([data[k], new[k]]) for k in data}
         t1 = time.perf_counter()
         loss = fit(actor, data, gains.subset_gain, sc, a.steps, a.lr, a.batch, a.seed + it,
@@ -382,7 +403,8 @@ def main(argv=None) -> int:
                                                      "reexport_git_commit", "solver")}
     m.update({"distilled_from": Path(a.model).name, "distil_iteration": str(best[2]),
               "distil_expert": f"rollout({a.base}) H={a.horizon} R={a.futures} "
-                               f"{a.neighbourhood} k_se={a.k_se}"})
+                               f"{a.neighbourhood} k_se={a.k_se}"
+                               + (" anchor=actor" if a.anchor == "actor" else "")})
     res = evaluate_policy(sc, ActorPolicy(actor, sc, algo), a.eval_episodes, 0)
     exported = None
     try:
