@@ -108,6 +108,14 @@ def _batches(urls) -> tuple[float, float]:
     return total, count
 
 
+def _replicates_text(a: dict) -> str:
+    r = a.get("replicates") or 1
+    if r == 1:
+        return ""
+    return (f"{r} clusters a configuration (each with processes and a router of its own, "
+            "their windows pooled), each cluster ")
+
+
 def _steal_text(res: dict) -> str:
     if res.get("steal_ms") is None:
         return ""
@@ -151,7 +159,8 @@ def _key(n: int, plants: int) -> str:
 
 def run(plants: int, windows: int, rounds: int, policy: str = "gca",
         name: str = "L5-N5-M5", per_instance: int | None = None,
-        batch_windows: tuple[float, ...] = (0.0,), slot_ms: float | None = None) -> dict:
+        batch_windows: tuple[float, ...] = (0.0,), slot_ms: float | None = None,
+        replicates: int = 1) -> dict:
     """The clusters' figures: those of the first batch window, and, with more than one,
     each window's under ``by_window`` (the clusters of every window take turns in one run;
     a window's clusters have the instance names, plant ids and so the spread of the
@@ -161,8 +170,9 @@ def run(plants: int, windows: int, rounds: int, policy: str = "gca",
     routers: list[subprocess.Popen] = []
     try:
         clusters = []
-        for bw, (n, n_plants) in ((bw, c) for bw in batch_windows
-                                  for c in _configs(plants, per_instance)):
+        for bw, (n, n_plants), rep in ((bw, c, r) for bw in batch_windows
+                                       for c in _configs(plants, per_instance)
+                                       for r in range(replicates)):
             # a router a cluster: an instance refuses to join a network where instances
             # of another rule answer
             zport = free_port()
@@ -189,6 +199,7 @@ def run(plants: int, windows: int, rounds: int, policy: str = "gca",
                 tr.create(pid, body, sc.M, sc.N, settle_s=0.0)
             spread = {inst: sum(owner_by_rule(p, names) == inst for p in ids) for inst in names}
             clusters.append({"n": n, "plants": n_plants, "procs": procs, "window": bw,
+                             "replicate": rep,
                              "router": router.pid, "tr": tr,
                              "ids": ids, "loop": Loop(sc, n_plants),
                              "spread": spread, "cpu": [], "routing": [], "driver": [],
@@ -269,10 +280,30 @@ def run(plants: int, windows: int, rounds: int, policy: str = "gca",
     return out
 
 
+def _pooled(clusters: list) -> list:
+    """The replicates of a configuration (its own processes and router each) as one
+    cluster: their windows' samples together, their counts summed."""
+    by_key: dict = {}
+    for c in clusters:
+        key = _key(c["n"], c["plants"])
+        if key not in by_key:
+            by_key[key] = {**c, **{k: list(c[k]) for k in _SAMPLES}}
+            continue
+        p = by_key[key]
+        for k in _SAMPLES:
+            p[k].extend(c[k])
+        p["missed"] += c["missed"]
+        p["batches"] = tuple(a + b for a, b in zip(p["batches"], c["batches"], strict=True))
+    return list(by_key.values())
+
+
+_SAMPLES = ("cpu", "routing", "driver", "round_ms", "roles", "wakeups", "rusage")
+
+
 def _figures(clusters: list, plants: int, per_instance: int | None) -> dict:
     """The runs (by cluster) and tables of one batch window's clusters."""
     out = {"runs": {}, "tables": {}}
-    for c in clusters:
+    for c in _pooled(clusters):
         med = float(np.median(c["cpu"]))
         bsum, bcount = c["batches"]
         out["runs"][_key(c["n"], c["plants"])] = {
@@ -365,7 +396,8 @@ def report(res: dict) -> str:
         f"load average before the run {res.get('loadavg', '?')}, after it "
         f"{res.get('loadavg_after', '?')}{_steal_text(res)}). "
         f"Plants of L5-N5-M5 (`{a['policy']}`), "
-        f"{a['windows']} windows of {a['rounds']} lock-step rounds each (a round's "
+        f"{_replicates_text(a)}{a['windows']} windows of {a['rounds']} lock-step rounds "
+        "each (a round's "
         "uplinks encoded, then published back to back), the clusters taking turns window "
         "by window; aggregated JSON frames over one router a cluster, on loopback; "
         f"{_window_text(a)}. Medians over the windows (p99 beside). Service "
@@ -399,7 +431,8 @@ def report(res: dict) -> str:
             lines += ["", "A configuration in both tables ("
                       + ", ".join(f"{runs[k]['instances']} instances of "
                                   f"{runs[k]['plants']} plants" for k in shared)
-                      + ") is one cluster, measured once."]
+                      + (") is one cluster, measured once." if (a.get("replicates") or 1) == 1
+                         else ") is one configuration, its clusters measured once.")]
     keys = list(runs)
     lines += [
         "",
@@ -512,8 +545,14 @@ def main(argv=None) -> int:
                    "the others beside them")
     p.add_argument("--slot-ms", type=float, default=None,
                    help="the plants' slot budget (default: the scenario's)")
+    p.add_argument("--replicates", type=int, default=1,
+                   help="clusters a configuration, each with processes and a router of its "
+                   "own, their windows pooled (what one set of processes happens to cost "
+                   "averaged out)")
     p.add_argument("--out", default=None, help="write the report (.md) and .json here")
     a = p.parse_args(argv)
+    if a.replicates < 1:
+        p.error("--replicates must be at least 1")
     cmd = "python -m benchmarks.scale_out " + " ".join(
         f"--{k.replace('_', '-')} {','.join(f'{x:g}' for x in v) if isinstance(v, tuple) else v}"
         for k, v in vars(a).items() if v is not None)
@@ -527,7 +566,8 @@ def main(argv=None) -> int:
     steal0, t0 = _steal_ms(), time.perf_counter()
     res["clusters"] = run(a.plants, a.windows, a.rounds, a.policy,
                           per_instance=a.plants_per_instance,
-                          batch_windows=a.batch_window, slot_ms=a.slot_ms)
+                          batch_windows=a.batch_window, slot_ms=a.slot_ms,
+                          replicates=a.replicates)
     steal1 = _steal_ms()
     res["loadavg_after"] = _loadavg()
     res["wall_s"] = time.perf_counter() - t0

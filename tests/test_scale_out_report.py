@@ -8,7 +8,7 @@ import argparse
 
 import pytest
 
-from benchmarks.scale_out import _configs, _key, _shares, efficiency, report
+from benchmarks.scale_out import _configs, _figures, _key, _shares, efficiency, report
 
 
 def test_the_clusters_of_both_tables_each_once():
@@ -83,3 +83,29 @@ def test_batch_windows_parse_as_distinct_shares():
     for bad in ("0.1,0.1", "0.6", "-0.1", "x"):
         with pytest.raises((argparse.ArgumentTypeError, ValueError)):
             _shares(bad)
+
+
+def _cluster(n, plants, cpu, rep, missed=0, batches=(10.0, 2.0)):
+    return {"n": n, "plants": plants, "window": 0.1, "replicate": rep,
+            "spread": {f"i{i}": plants // n for i in range(n)},
+            "cpu": list(cpu), "routing": [1.0] * len(cpu), "driver": [2.0] * len(cpu),
+            "round_ms": [3.0] * len(cpu), "wakeups": [1.0] * len(cpu),
+            "rusage": list(cpu), "roles": [{"loop": c, "zenoh": 0.0, "other": 0.0}
+                                            for c in cpu],
+            "missed": missed, "batches": batches}
+
+
+def test_replicates_of_a_configuration_are_pooled_not_overwritten():
+    clusters = [_cluster(1, 8, [100.0, 110.0, 120.0], 0, missed=1),
+                _cluster(1, 8, [200.0, 210.0, 220.0], 1, missed=2, batches=(30.0, 4.0)),
+                _cluster(2, 8, [300.0], 0), _cluster(2, 8, [500.0], 1),
+                _cluster(4, 8, [400.0], 0), _cluster(4, 8, [400.0], 1)]
+    fig = _figures(clusters, 8, None)
+    one = fig["runs"]["1x8"]
+    # the median of all six windows, not of the last replicate's three
+    assert one["service_cpu_us"]["p50"] == pytest.approx(160.0)
+    assert one["missed"] == 3
+    assert one["mean_batch"] == pytest.approx(40.0 / 6.0)
+    assert fig["runs"]["2x8"]["service_cpu_us"]["p50"] == pytest.approx(400.0)
+    assert fig["tables"]["fixed_total"]["efficiency"] == pytest.approx([1.0, 0.4, 0.4])
+    assert len(clusters[0]["cpu"]) == 3  # the clusters themselves are left as they were
