@@ -19,7 +19,7 @@ instances (the sum of their threads' run time, /proc/PID/task/*/schedstat) over 
 plant-slots, and the router's CPU over the messages it routed (one uplink and one downlink
 a plant-slot). Each table's efficiency is against its own 1-instance cluster of the same
 run. Beside it, the driver's own CPU (this process: the simulated radios and its zenoh
-session) per plant-slot, the instances' CPU by thread (event loop, zenoh), their
+session) per plant-slot, the instances' CPU by thread (Python's, zenoh's), their
 wake-ups, the slots they stepped together (``wncs_step_batch_size``), and what an idle
 instance costs. ``--batch-window`` starts the instances with that batch window (a share
 of the plants' slot budget: an instance waits for the uplinks of its other active plants
@@ -69,8 +69,9 @@ def _rusage_s(pids) -> float:
 
 
 def _threads(pids) -> dict[str, int]:
-    """Run time (ns) of the processes' threads, summed by role: ``loop`` (the event loop's
-    thread: the slot path, HTTP, the zenoh callbacks' hand-over), ``zenoh`` (zenoh's
+    """Run time (ns) of the processes' threads, summed by role: ``loop`` (the Python
+    threads: the event loop's, with the slot path and HTTP, and those zenoh's Python binding
+    runs the callbacks on, with their hand-over), ``zenoh`` (zenoh's
     runtime: net, rx, tx, app, acc threads) and ``other``."""
     out = {"loop": 0, "zenoh": 0, "other": 0}
     for pid in pids:
@@ -440,13 +441,14 @@ def report(res: dict) -> str:
         "",
         "The same CPU by the instances' rusage (user + system time, /proc/PID/stat, in "
         "clock ticks), and where the service CPU of a plant-slot goes (medians over the "
-        "windows): the event loop's thread (the slot path, the zenoh callbacks' hand-over) "
-        "and zenoh's own threads; the instances' wake-ups (voluntary context switches, all "
+        "windows): the Python threads (the event loop's, with the slot path, and those the "
+        "zenoh binding runs the callbacks on, with their hand-over) and zenoh's own "
+        "threads; the instances' wake-ups (voluntary context switches, all "
         "threads) per plant-slot; and the mean number of slots stepped together (one actor "
         "run for them: `wncs_step_batch_size`). Efficiency by rusage: against the 1-instance "
         "row of the same table (fixed total / fixed share).",
         "",
-        "| instances | plants | by rusage (µs) | efficiency by rusage | event loop (µs) | "
+        "| instances | plants | by rusage (µs) | efficiency by rusage | Python threads (µs) | "
         "zenoh threads (µs) | wake-ups per plant-slot | slots stepped together |",
         "|---|---|---|---|---|---|---|---|",
     ]
@@ -468,7 +470,7 @@ def report(res: dict) -> str:
     fit = ""
     if len(xs) >= 2 and max(xs) > min(xs):
         b, a0 = np.polyfit(xs, ys, 1)
-        fit = (f" Fitted through the {len(xs)} clusters, a plant-slot costs {a0:.0f} µs plus "
+        fit = (f" Fitted through the {len(xs)} configurations, a plant-slot costs {a0:.0f} µs plus "
                f"{b:.0f} µs a batch shared by the slots stepped together.")
         if not _primary(a):
             fit += (" The driver sends every plant's uplink at once, and a drain of an "
@@ -485,7 +487,7 @@ def report(res: dict) -> str:
         "",
         " ".join(goal) + fit
         + f" An idle instance used {idle:.0f} µs of CPU a second ({roles['loop']:.0f} on its "
-        f"event loop's thread, {roles['zenoh']:.0f} on zenoh's threads; "
+        f"Python threads, {roles['zenoh']:.0f} on zenoh's threads; "
         f"{c['idle_wakeups_per_instance_s']:.1f} wake-ups a second). On a machine with "
         f"fewer cores ({os.cpu_count()}) than instances, router and driver, the processes "
         "also take turns on the cores.",
