@@ -480,7 +480,7 @@ class RolloutPolicy:
         if self.neighbourhood == "base":
             return [ch0[b: b + 1] for b in range(B)]
         succ = self._succ[self._h_of(obs.csi)]  # (B, D, L)
-        W = (self.device_weights(obs)[:, :, None] * succ if weights is None
+        W = (self.base_weights(obs) if weights is None
              else np.asarray(weights, dtype=np.float64))
         big = 1e6 * (W.max(axis=(1, 2)) + 1.0)  # (B,)
         usable = succ >= 0.5
