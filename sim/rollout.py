@@ -177,6 +177,16 @@ def _solve_masked(G, rhs, mask, N, M_, z):
         z[r] = acc / M_[r, r]
 
 
+def _p_ct(P, C, m, Pc):
+    """Pc = P c_mᵀ (c_m the m-th row of C), into Pc."""
+    K = P.shape[0]
+    for i in range(K):
+        a_ = 0.0
+        for j in range(K):
+            a_ += P[i, j] * C[m, j]
+        Pc[i] = a_
+
+
 def _simulate(mode, steps, terminal, plant_of, fut_of, ch_first, x0, xh0, P0, aoi0, h0,
               w_d, v_d, pk_d, chn_d, A, Bm, C, Vd, Wn, Q, Rc, beta, x_max, succ, cum_lo,
               cum_mid, Gg, Hg, Sv, SA, bSb, Sterm, drop, total):
@@ -232,11 +242,7 @@ def _simulate(mode, steps, terminal, plant_of, fut_of, ch_first, x0, xh0, P0, ao
                 if mode == 0:
                     for m in range(M):
                         # v_m = c P S P cᵀ / (c P cᵀ + V_mm)
-                        for i in range(K):
-                            a_ = 0.0
-                            for j in range(K):
-                                a_ += P[i, j] * C[m, j]
-                            Pc[i] = a_
+                        _p_ct(P, C, m, Pc)
                         den = Vd[m]
                         for i in range(K):
                             den += C[m, i] * Pc[i]
@@ -298,11 +304,7 @@ def _simulate(mode, steps, terminal, plant_of, fut_of, ch_first, x0, xh0, P0, ao
                 y = v_d[f, s, m]
                 for i in range(K):
                     y += C[m, i] * x[i]
-                for i in range(K):
-                    a_ = 0.0
-                    for j in range(K):
-                        a_ += P[i, j] * C[m, j]
-                    Pc[i] = a_
+                _p_ct(P, C, m, Pc)
                 sm = Vd[m]
                 inn = y
                 for i in range(K):
@@ -361,6 +363,7 @@ def _simulate(mode, steps, terminal, plant_of, fut_of, ch_first, x0, xh0, P0, ao
 
 if njit is not None:
     _solve_masked = njit(cache=True)(_solve_masked)
+    _p_ct = njit(cache=True)(_p_ct)
     _simulate = njit(cache=True)(_simulate)
 
 
@@ -463,7 +466,7 @@ class RolloutPolicy:
         success probability of each (device, channel) pair."""
         return self.device_weights(obs)[:, :, None] * self._succ[self._h_of(obs.csi)]
 
-    def anchor_weights(self, obs, anchor):
+    def default_anchor_weights(self, obs, anchor):
         """Default matching weights around an ``anchor`` matching (B, M+N, L) bool given
         without its own: the base's weights scaled below 1, plus 1 on the anchor's pairs."""
         W = self.base_weights(obs)
@@ -509,7 +512,7 @@ class RolloutPolicy:
         are built around that matching instead of the base's: it is candidate 0 (what the
         others are scored against and what is kept when none clears the bar), the toggles
         are best matchings of ``anchor_weights`` (B, M+N, L; the weights whose matching the
-        anchor is, e.g. a learned actor's κ ⊙ a_com; default :meth:`anchor_weights`) with
+        anchor is, e.g. a learned actor's κ ⊙ a_com; default :meth:`default_anchor_weights`) with
         a device forced in or out. The simulated slots after the decision are the base's
         either way."""
         t0 = time.process_time()
@@ -518,10 +521,9 @@ class RolloutPolicy:
         W = None
         if anchor is not None:
             D0 = np.asarray(anchor, dtype=bool)
-            W = (self.anchor_weights(obs, D0) if anchor_weights is None
+            W = (self.default_anchor_weights(obs, D0) if anchor_weights is None
                  else np.asarray(anchor_weights, dtype=np.float64))
-            am = D0[:, self.sc.M:].any(axis=2)
-            u0 = np.where(am, self.gain(obs.x_hat, am), 0.0)
+            u0 = self._commands(obs, D0)
         self.last_anchor = D0  # candidate 0: the base's matching, or the anchor
         cands = self.candidates(obs, D0, W)
         B = D0.shape[0]
@@ -544,8 +546,9 @@ class RolloutPolicy:
         self.last_candidates = [(cands[b], np.zeros(len(cands[b])), np.zeros(len(cands[b])))
                                 for b in range(B)]
         if todo.size:
-            chosen, gains = self._choose(obs, [cands[b] for b in todo], todo, H, terminal)
-            for b, (mean, se) in zip(todo, self._cand_stats, strict=True):
+            chosen, gains, diffs = self._choose(obs, [cands[b] for b in todo], todo, H,
+                                                terminal)
+            for b, (mean, se) in zip(todo, diffs, strict=True):
                 self.last_candidates[b] = (cands[b], np.concatenate([[0.0], mean]),
                                            np.concatenate([[0.0], se]))
             for b, ch, g in zip(todo, chosen, gains, strict=True):
@@ -557,17 +560,23 @@ class RolloutPolicy:
                 Db[idx, ch[idx]] = True
                 D[b] = Db
                 self.stats["changed"] += 1
-            mask = D[:, self.sc.M:].any(axis=2)
-            u = np.where(mask, self.gain(obs.x_hat, mask), 0.0)
+            u = self._commands(obs, D)
         self.stats["decisions"] += B
         self.stats["plant_slots"] += B
         self.stats["seconds"] += time.process_time() - t0
         return D, u
 
+    def _commands(self, obs, D):
+        """The base controller's commands (B, N) for the matchings D: sa_lqr over each
+        plant's scheduled actuators, 0 on the others."""
+        mask = D[:, self.sc.M:].any(axis=2)
+        return np.where(mask, self.gain(obs.x_hat, mask), 0.0)
+
     # ------------------------------------------------------------------ the simulation
     def _choose(self, obs, cands, plants, H, terminal):
         """Simulate every candidate of each plant over its R common futures; the chosen
-        channel vector per plant (None: keep the base) and its (gain, se) over the base."""
+        channel vector per plant (None: keep the base), its (gain, se) over the base, and
+        every non-base candidate's (mean, se) of its cost difference to the base."""
         sc = self.sc
         R, K, M, Dd, L = self.R, sc.K, sc.M, sc.D, sc.L
         n_c = np.array([len(c) for c in cands])
@@ -591,7 +600,7 @@ class RolloutPolicy:
             total = self._simulate_numpy(obs, plants, owner, ch_first, dr, H, terminal)
         total = total.reshape(len(owner), R)
         chosen, gains = [], []
-        self._cand_stats = []  # (mean, se) of every non-base candidate's difference, per plant
+        diffs = []
         start = 0
         for i, n in enumerate(n_c):
             tot = total[start: start + n]
@@ -600,12 +609,12 @@ class RolloutPolicy:
             se = diff.std(axis=1, ddof=1) / np.sqrt(R) if R > 1 else np.zeros_like(mean)
             with np.errstate(invalid="ignore"):  # k_se = inf on se = 0
                 score = np.nan_to_num(mean + self.k_se * se, nan=np.inf)
-            self._cand_stats.append((mean, se))
+            diffs.append((mean, se))
             k = int(np.argmin(score))
             chosen.append(cands[i][k + 1] if score[k] < 0 else None)
             gains.append((-float(mean[k]), float(se[k])))
             start += n
-        return chosen, gains
+        return chosen, gains, diffs
 
     def _simulate_numpy(self, obs, plants, owner, ch_first, dr, H, terminal):
         sc = self.sc

@@ -10,7 +10,7 @@ pytest.importorskip("onnxruntime")
 
 from sim.calibrate import load_loss_rates  # noqa: E402
 from sim.paths import scenario_path  # noqa: E402
-from training import embedding  # noqa: E402
+from training import distil, embedding  # noqa: E402
 from training.algos import obs_tensors  # noqa: E402
 from training.distil import (  # noqa: E402
     candidate_scores,
@@ -274,3 +274,15 @@ def test_collect_anchored_at_the_actor_ranks_the_actors_own_matching():
             assert (k > 0).any()
         else:
             assert (ch0 != ch_s).any(axis=1).mean() > 0.2
+
+
+@pytest.mark.parametrize("tau", [0.0, -1.0, float("nan")])
+def test_a_temperature_not_above_zero_is_refused(tau, tmp_path, capsys):
+    diff = np.array([[0.0, -1.0, 2.0]])
+    se = np.array([[0.0, 0.5, 0.5]])
+    with pytest.raises(ValueError, match="tau must be above 0"):
+        cost_targets(diff, se, tau)
+    with pytest.raises(SystemExit) as e:
+        distil.main(["--model", "m.onnx", "--out", str(tmp_path / "d"), "--tau", str(tau)])
+    assert e.value.code == 2 and "--tau must be above 0" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()

@@ -105,6 +105,8 @@ def cost_targets(diff, se, tau: float) -> tuple[np.ndarray, np.ndarray]:
     the non-base candidates' differences (robust to one candidate whose loop runs away);
     the padding (diff = +inf) gets 0. Weight 1 on the slots with at least two candidates
     and s > 0, else 0 (nothing to rank)."""
+    if not tau > 0:
+        raise ValueError(f"tau must be above 0 (the softmin's temperature), not {tau}")
     valid = np.isfinite(diff)
     n = valid.sum(axis=1)
     other = valid.copy()
@@ -323,6 +325,8 @@ def main(argv=None) -> int:
                          "current actor's own (module docstring)")
     ap.add_argument("--resume", action="store_true")
     a = ap.parse_args(argv)
+    if not a.tau > 0:
+        ap.error(f"--tau must be above 0 (the softmin's temperature), not {a.tau}")
     torch.set_num_threads(1)
     torch.manual_seed(a.seed)
     out = a.out
