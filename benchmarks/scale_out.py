@@ -281,6 +281,9 @@ def run(plants: int, windows: int, rounds: int, policy: str = "gca",
     return out
 
 
+_SAMPLES = ("cpu", "routing", "driver", "round_ms", "roles", "wakeups", "rusage")
+
+
 def _pooled(clusters: list) -> list:
     """The replicates of a configuration (its own processes and router each) as one
     cluster: their windows' samples together, their counts summed."""
@@ -296,9 +299,6 @@ def _pooled(clusters: list) -> list:
         p["missed"] += c["missed"]
         p["batches"] = tuple(a + b for a, b in zip(p["batches"], c["batches"], strict=True))
     return list(by_key.values())
-
-
-_SAMPLES = ("cpu", "routing", "driver", "round_ms", "roles", "wakeups", "rusage")
 
 
 def _figures(clusters: list, plants: int, per_instance: int | None) -> dict:
@@ -398,9 +398,9 @@ def report(res: dict) -> str:
         f"{res.get('loadavg_after', '?')}{_steal_text(res)}). "
         f"Plants of L5-N5-M5 (`{a['policy']}`), "
         f"{_replicates_text(a)}{a['windows']} windows of {a['rounds']} lock-step rounds "
-        "each (a round's "
-        "uplinks encoded, then published back to back), the clusters taking turns window "
-        "by window; aggregated JSON frames over one router a cluster, on loopback; "
+        "each (a round's uplinks encoded, then published back to back), the clusters "
+        "taking turns window by window; aggregated JSON frames over one router a cluster, "
+        "on loopback; "
         f"{_window_text(a)}. Medians over the windows (p99 beside). Service "
         "CPU: the run time of the instances' own threads (/proc/PID/task/*/schedstat). "
         "The efficiency of a row: its plant-slots per service CPU-second over those of the "
