@@ -226,15 +226,60 @@ def confident_labels(data, min_z: float) -> tuple[np.ndarray, np.ndarray]:
     return D, D[:, -data["mask"].shape[1]:].any(axis=2)
 
 
+def weighted_bce(logits, tgt, w):
+    """Σ w · BCE(logits, tgt) / Σ w over a batch's (device, channel) pairs."""
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, tgt, reduction="none")
+    return (w * bce).sum() / w.sum()
+
+
+def command_loss(a_ctrl, u_t, m):
+    """The commands' squared error to ``u_t`` (B, N), relative to 1 + ‖u_t‖, on the
+    actuators of the mask ``m`` (B, N), averaged over those."""
+    scale = 1.0 + u_t.norm(dim=1, keepdim=True)
+    return ((m * (a_ctrl - u_t) / scale) ** 2).sum() / m.sum().clamp(min=1.0)
+
+
+def adam_steps(actor, data, batch_loss, steps: int, lr: float, batch: int, seed: int,
+               rows=None, on_step=None) -> list[float]:
+    """``steps`` Adam steps (gradient norm clipped at 1) on ``batch_loss(idx, inputs,
+    a_com, a_ctrl)`` over batches of ``batch`` slots drawn with replacement from ``rows``
+    (default: all of ``data``) by a generator of ``seed``; ``on_step(step, actor, losses)``
+    after each step, with the losses so far. The losses of the steps."""
+    gen = np.random.default_rng(seed)
+    opt = torch.optim.Adam(actor.parameters(), lr=lr)
+    n = len(data["x_hat"]) if rows is None else len(rows)
+    losses = []
+    actor.train()
+    for step in range(1, steps + 1):
+        idx = gen.integers(n, size=min(batch, n))
+        if rows is not None:
+            idx = rows[idx]
+        obs = Observation(t=np.zeros(len(idx), dtype=np.int64),
+                          **{k: data[k][idx] for k in KEYS})
+        inputs = obs_tensors(obs, actor.use_aoi)
+        a_com, a_ctrl = actor(**inputs)
+        loss = batch_loss(idx, inputs, a_com, a_ctrl)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(actor.parameters(), 1.0)
+        opt.step()
+        losses.append(float(loss.detach()))
+        if on_step is not None:
+            on_step(step, actor, losses)
+    actor.eval()
+    return losses
+
+
 def fit(actor, data, subset_gain, sc, steps: int, lr: float, batch: int, seed: int,
-        loss_kind: str = "push", min_z: float = 0.0, tau: float = 1.0) -> float:
+        loss_kind: str = "push", min_z: float = 0.0, tau: float = 1.0, *,
+        com_weight: float = 1.0, ctrl_weight: float = 1.0, rows=None,
+        on_step=None) -> float:
     """Adam on the cloning loss (``push``, ``pairs`` or ``cost``, module docstring) over
     the aggregated labels (``pairs``: the expert's decisions of at least ``min_z`` standard
     errors of gain, :func:`confident_labels`; ``cost``: the softmin target of temperature
-    ``tau``, :func:`cost_targets`); the last 100 steps' mean loss."""
-    gen = np.random.default_rng(seed)
-    opt = torch.optim.Adam(actor.parameters(), lr=lr)
-    n = len(data["target"])
+    ``tau``, :func:`cost_targets`), its a_com and command terms weighted ``com_weight`` and
+    ``ctrl_weight``, the batches drawn from ``rows`` (:func:`adam_steps`); the last 100
+    steps' mean loss."""
     if loss_kind == "pairs" and min_z > 0:
         D_all, mask_all = confident_labels(data, min_z)
         data = {**data, "expert": D_all, "mask": mask_all}
@@ -243,22 +288,14 @@ def fit(actor, data, subset_gain, sc, steps: int, lr: float, batch: int, seed: i
     if loss_kind == "cost":
         q_all, w_all = cost_targets(data["cand_diff"], data["cand_se"], tau)
         valid_all = np.isfinite(data["cand_diff"])
-    losses = []
-    actor.train()
-    for _ in range(steps):
-        idx = gen.integers(n, size=min(batch, n))
-        obs = Observation(t=np.zeros(len(idx), dtype=np.int64),
-                          **{k: data[k][idx] for k in KEYS})
-        inputs = obs_tensors(obs, actor.use_aoi)
-        a_com, a_ctrl = actor(**inputs)
+
+    def batch_loss(idx, inputs, a_com, a_ctrl):
         m = torch.from_numpy(data["mask"][idx].astype(np.float32))
         if loss_kind in ("pairs", "cost"):
             if loss_kind == "pairs":
                 tgt, w = (torch.from_numpy(v.astype(np.float32))
                           for v in pair_targets(data["expert"][idx], kap_all[idx]))
-                bce = torch.nn.functional.binary_cross_entropy_with_logits(
-                    com_logits(actor, **inputs), tgt, reduction="none")
-                loss = (w * bce).sum() / w.sum()
+                loss = weighted_bce(com_logits(actor, **inputs), tgt, w)
             else:
                 loss = cost_loss(com_logits(actor, **inputs), data["cand"][idx],
                                  q_all[idx], w_all[idx], valid_all[idx])
@@ -270,14 +307,9 @@ def fit(actor, data, subset_gain, sc, steps: int, lr: float, batch: int, seed: i
             tgt = torch.from_numpy(np.log(data["target"][idx] + 1e-4).astype(np.float32))
             loss = (w * (torch.log(a_com + 1e-4) - tgt) ** 2).sum() / w.sum()
         u_t = torch.from_numpy(u_t_all[idx].astype(np.float32))
-        scale = 1.0 + u_t.norm(dim=1, keepdim=True)
-        loss = loss + ((m * (a_ctrl - u_t) / scale) ** 2).sum() / m.sum().clamp(min=1.0)
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(actor.parameters(), 1.0)
-        opt.step()
-        losses.append(float(loss.detach()))
-    actor.eval()
+        return com_weight * loss + ctrl_weight * command_loss(a_ctrl, u_t, m)
+
+    losses = adam_steps(actor, data, batch_loss, steps, lr, batch, seed, rows, on_step)
     return float(np.mean(losses[-100:]))
 
 
