@@ -286,3 +286,17 @@ def test_a_temperature_not_above_zero_is_refused(tau, tmp_path, capsys):
         distil.main(["--model", "m.onnx", "--out", str(tmp_path / "d"), "--tau", str(tau)])
     assert e.value.code == 2 and "--tau must be above 0" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+
+
+def test_a_run_is_resumed_only_on_the_episodes_it_was_judged_on(tmp_path, capsys):
+    out = tmp_path / "d"
+    out.mkdir()
+    torch.save({"judge": "val"}, out / "state.pt")  # what a run judged on val leaves
+    with pytest.raises(SystemExit) as e:
+        distil.main(["--model", "models/gca-L10-N10-M10.onnx", "--out", str(out),
+                     "--resume"])
+    assert e.value.code == 2 and "resume it with --judge val" in capsys.readouterr().err
+    torch.save({}, out / "state.pt")  # a state from before --judge was judged on val
+    with pytest.raises(SystemExit):
+        distil.main(["--model", "models/gca-L10-N10-M10.onnx", "--out", str(out),
+                     "--resume", "--judge", "fresh"])

@@ -70,14 +70,14 @@ def test_noise_counts_known_answer():
 def fit_json(labels, tmp_path, name, *extra):
     out = tmp_path / f"{name}.json"
     assert refit.main(["fit", "--model", MODEL, "--labels", str(labels), "--out", str(out),
-                       "--lr", "1e-3", "--batch", "32", "--val-episodes", "4", *extra]) == 0
+                       "--lr", "1e-3", "--batch", "32", "--judge-episodes", "4", *extra]) == 0
     return json.loads(out.read_text())["results"]
 
 
 def test_a_fit_of_no_steps_is_the_warm_start(labels, tmp_path):
     r = fit_json(labels, tmp_path, "zero", "--target", "proximal", "--min-z", "1",
                  "--steps", "0")
-    assert [(x["steps"], x["paired"], x["paired_se"]) for x in r] == [(0, 0.0, 0.0)]
+    assert [(x["steps"], x["fresh_paired"], x["fresh_paired_se"]) for x in r] == [(0, 0.0, 0.0)]
 
 
 @pytest.mark.parametrize("target", ["proximal", "hinge"])
@@ -88,3 +88,37 @@ def test_a_fit_is_a_function_of_its_seed(labels, tmp_path, target):
     c = fit_json(labels, tmp_path, "c", *args, "--seed", "5")
     assert a == b and a != c
     assert 0.0 <= a[0]["agree_held_out"] <= 1.0
+
+
+def test_the_fresh_judge_is_no_other_stream_of_episodes():
+    from training.config import JUDGES, SELECTION_EPISODE0, STATS_EPISODE0, VAL_EPISODE0
+    from training.distil import DISTIL_EPISODE0
+
+    first, count = JUDGES["fresh"]
+    others = [0, VAL_EPISODE0, STATS_EPISODE0, SELECTION_EPISODE0, DISTIL_EPISODE0,
+              refit.LABEL_EPISODE0]  # each stream uses fewer than a million ids
+    assert all(first >= s + 1_000_000 for s in others) and count == 1000
+    assert JUDGES["val"] == (VAL_EPISODE0, 100)
+
+
+def test_a_fit_is_judged_on_each_set_named(labels, tmp_path):
+    r = fit_json(labels, tmp_path, "both", "--target", "proximal", "--steps", "0",
+                 "--judge", "val,fresh")
+    assert r[0]["val_paired"] == 0.0 and r[0]["fresh_paired"] == 0.0
+    assert r[0]["val_J"] != r[0]["fresh_J"]  # other episodes
+    with pytest.raises(SystemExit, match="--judge"):
+        fit_json(labels, tmp_path, "bad", "--target", "proximal", "--steps", "0",
+                 "--judge", "val,eval")
+
+
+def test_judging_a_run_whose_actors_are_the_warm_start_gives_zero(tmp_path):
+    warm = refit.warm_start(MODEL)[0]
+    sd = warm.state_dict()
+    torch.save({"iteration": 2, "actor": sd, "best": (0.0, sd, 0)}, tmp_path / "state.pt")
+    out = tmp_path / "judged.json"
+    assert refit.main(["judge", "--model", MODEL, "--run", str(tmp_path / "state.pt"),
+                       "--judge", "fresh,val", "--judge-episodes", "3",
+                       "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["results"]
+    assert [r["actor"] for r in rows] == ["iteration 2 (last)", "iteration 0 (kept)"]
+    assert all(r[f"{j}_paired"] == 0.0 for r in rows for j in ("fresh", "val"))

@@ -29,6 +29,12 @@ TEACHERS = ("sa_aoi", "voi", "alt_aoi")  # each + sa_lqr; --teacher may also be 
 VAL_EPISODE0 = 1_000_000  # validation
 STATS_EPISODE0 = 2_000_000  # normalisation statistics
 SELECTION_EPISODE0 = 3_000_000  # teacher choice and model selection between runs
+# Judging a refit against its warm start (training.distil, training.refit): the warm start
+# was kept as the best of its training run on the validation episodes, so on those it is
+# ahead of any other actor by its selection alone.
+JUDGE_EPISODE0 = 7_000_000
+JUDGES = {"fresh": (JUDGE_EPISODE0, 1000),  # (first episode id, episodes)
+          "val": (VAL_EPISODE0, 100)}  # the validation episodes the warm start was kept on
 
 
 @dataclass

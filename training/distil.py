@@ -37,11 +37,13 @@ actor's matching.
 ``--control follow`` gives the actor the ``follow`` control output (training.policies):
 the commands are sa_lqr over the actuators its scheduling branch marks instead of the
 warm start's (``turns``: alt_aoi's turns), so a matching that departs from the turns is
-commanded for. After every iteration the actor is validated on the 100 held-out TRAIN
-episodes of training (ids from ``VAL_EPISODE0``), paired episode by episode with the warm
-start; the iteration with the lowest mean paired difference (the warm start's is 0) is
-exported and evaluated on the SPEC §2 EVAL episodes, paired with the expert's base and
-the warm start. Writes DIR/actor.onnx, DIR/distil.json and DIR/distil.log; DIR/state.pt
+commanded for. After every iteration the actor is judged on ``--judge`` episodes, paired
+episode by episode with the warm start: ``fresh`` (default), 1,000 held-out TRAIN episodes
+used by no training (ids from ``JUDGE_EPISODE0``); ``val``, the 100 validation episodes of
+training (ids from ``VAL_EPISODE0``), on which the warm start was kept as the best of its
+run and so is ahead of any other actor by that selection alone. The iteration with the
+lowest mean paired difference (the warm start's is 0) is exported and evaluated on the
+SPEC §2 EVAL episodes, paired with the expert's base and the warm start. Writes DIR/actor.onnx, DIR/distil.json and DIR/distil.log; DIR/state.pt
 after each iteration (``--resume`` continues from it).
 """
 
@@ -69,7 +71,7 @@ from wncs.policies import Observation, make_policy
 
 from .algos import ActorPolicy, make_algorithm, obs_tensors
 from .builder import base_gains
-from .config import VAL_EPISODE0, TrainConfig
+from .config import JUDGES, TrainConfig
 from .export import export_actor
 from .policies import BINARY_MASKS
 from .reexport import rebuild
@@ -355,6 +357,10 @@ def main(argv=None) -> int:
     ap.add_argument("--anchor", default="base", choices=ANCHORS,
                     help="build the expert's candidates around the base's matching or the "
                          "current actor's own (module docstring)")
+    ap.add_argument("--judge", default="fresh", choices=tuple(JUDGES),
+                    help="the episodes an iteration is judged on against the warm start: "
+                         "fresh (1,000 used by no training) or val (the 100 validation "
+                         "episodes the warm start was kept on, which favour it)")
     ap.add_argument("--resume", action="store_true")
     a = ap.parse_args(argv)
     if not a.tau > 0:
@@ -383,9 +389,11 @@ def main(argv=None) -> int:
     expert = RolloutPolicy(sc, lr_, base=a.base, horizon=a.horizon, futures=a.futures,
                            neighbourhood=a.neighbourhood, k_se=a.k_se)
 
+    judge0, judged = JUDGES[a.judge]
+
     def validate(net):
-        return evaluate_policy(sc, ActorPolicy(net, sc, algo), 100, a.seed, purpose=TRAIN,
-                               episode0=VAL_EPISODE0)["episode_J"]
+        return evaluate_policy(sc, ActorPolicy(net, sc, algo), judged, a.seed, purpose=TRAIN,
+                               episode0=judge0)["episode_J"]
 
     def score(ep_J):  # (J, paired difference to the warm start, its se)
         d = np.asarray(ep_J) - warm_J
@@ -394,6 +402,9 @@ def main(argv=None) -> int:
     state_path = out / "state.pt"
     if a.resume and state_path.exists():
         st = torch.load(state_path, weights_only=False)
+        if st.get("judge", "val") != a.judge:
+            ap.error(f"{state_path} was judged on the {st.get('judge', 'val')} episodes, "
+                     f"not {a.judge}: resume it with --judge {st.get('judge', 'val')}")
         actor.load_state_dict(st["actor"])
         warm_J = st["warm_J"]
         data, history, best, it0 = st["data"], st["history"], st["best"], st["iteration"]
@@ -403,11 +414,11 @@ def main(argv=None) -> int:
         J0 = float(np.mean(warm_J))
         data, history, best, it0 = None, [{"iteration": 0, "val_J": J0, "val_diff": 0.0}], (
             0.0, copy.deepcopy(actor.state_dict()), 0), 0
-        log(f"warm start {a.model}: validation J {J0:.2f}")
+        log(f"warm start {a.model}: J {J0:.2f} on the {a.judge} episodes")
         if a.control == "follow":
             J, d, se = score(validate(actor))
             history[0]["val_J_follow"], history[0]["val_diff_follow"] = J, d
-            log(f"warm start with the follow control: validation J {J:.2f}, paired "
+            log(f"warm start with the follow control: J {J:.2f}, paired "
                 f"{d:+.2f} ± {se:.2f}")
     for it in range(it0 + 1, a.iterations + 1):
         t0 = time.perf_counter()
@@ -427,11 +438,11 @@ def main(argv=None) -> int:
                         "expert_changed_share": expert.stats["changed"]
                         / max(expert.stats["plant_slots"], 1)})
         log(f"iteration {it}: {len(data['target'])} labelled states, loss {loss:.4g}, "
-            f"validation J {J:.2f}, paired with the warm start {d:+.2f} ± {se:.2f} "
+            f"{a.judge} J {J:.2f}, paired with the warm start {d:+.2f} ± {se:.2f} "
             f"(best {best[0]:+.2f} at {best[2]}); labels "
             f"{t1 - t0:.0f} s, fit {time.perf_counter() - t1:.0f} s")
         torch.save({"actor": actor.state_dict(), "data": data, "history": history,
-                    "best": best, "iteration": it, "warm_J": warm_J},
+                    "best": best, "iteration": it, "warm_J": warm_J, "judge": a.judge},
                    state_path.with_suffix(".tmp"))
         state_path.with_suffix(".tmp").replace(state_path)
     actor.load_state_dict(best[1])
@@ -455,7 +466,7 @@ def main(argv=None) -> int:
               "J": res["J"], "J_se": res["J_se"], "evaluated": "torch actor",
               "onnx": None if exported is None else {
                   "J": exported["J"], "J_se": exported["J_se"], **paired(exported, base)},
-              "kept_iteration": best[2],
+              "kept_iteration": best[2], "judge": a.judge,
               "history": history,
               "vs_base": {"policy": a.base, "J": base["J"], "J_se": base["J_se"],
                           **paired(res, base)},

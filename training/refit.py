@@ -18,12 +18,18 @@ fits of a warm start to them.
     with a gain of 0 se (no spread over the futures), which ``--min-z`` clones whatever z.
     The candidates' figures need a distillation run's state (the chunks do not store the
     candidates).
+``python -m training.refit judge --model M --run DIR/state.pt [--judge fresh,val]``
+    judges a distillation run's actors, the last iteration's and the one it kept, paired
+    with the warm start on each of the ``--judge`` episode sets (below).
 ``python -m training.refit fit --model M --run DIR/state.pt|--labels DIR --target T
 --steps 150,400,1000 --out FILE.json``
-    fits the warm start (with the ``follow`` control) to the labels and validates it on
-    the 100 held-out validation episodes (ids from ``VAL_EPISODE0``, seed 0) after each of
-    the ``--steps`` (one run of Adam, validated on the way), paired episode by episode
-    with the warm start. ``--target``:
+    fits the warm start (with the ``follow`` control) to the labels and judges it after
+    each of the ``--steps`` (one run of Adam, judged on the way), paired episode by episode
+    with the warm start, on each of the ``--judge`` episode sets (seed 0): ``fresh``, 1,000
+    held-out TRAIN episodes used by no training (ids from ``JUDGE_EPISODE0``); ``val``,
+    the 100 validation episodes of training (ids from ``VAL_EPISODE0``), on which the warm
+    start was kept as the best of its run, so that they favour it over any other actor.
+    ``--target``:
 
     - ``pairs``: training.distil's ``pairs`` loss and its command term, the expert's
       decisions of at least ``--min-z`` se cloned, the anchor's elsewhere;
@@ -69,7 +75,7 @@ from wncs.policies import Observation
 
 from .algos import ActorPolicy, make_algorithm, obs_tensors
 from .builder import base_gains
-from .config import VAL_EPISODE0, TrainConfig
+from .config import JUDGES, TrainConfig
 from .distil import (
     ANCHORS,
     DISTIL_EPISODE0,
@@ -102,10 +108,12 @@ def warm_start(model: str, control: str = "follow"):
     return with_control(actor, control), sc, make_algorithm(cfg), cfg
 
 
-def validate(net, sc, algo, episodes: int = 100) -> np.ndarray:
-    """Per-episode J of ``net`` on the first ``episodes`` validation episodes (seed 0)."""
-    return np.asarray(evaluate_policy(sc, ActorPolicy(net, sc, algo), episodes, 0,
-                                      purpose=TRAIN, episode0=VAL_EPISODE0)["episode_J"])
+def judge(net, sc, algo, name: str, episodes: int | None = None) -> np.ndarray:
+    """Per-episode J of ``net`` on the judge ``name``'s episodes (training.config.JUDGES; the
+    first ``episodes`` of them if given), seed 0."""
+    episode0, count = JUDGES[name]
+    return np.asarray(evaluate_policy(sc, ActorPolicy(net, sc, algo), episodes or count, 0,
+                                      purpose=TRAIN, episode0=episode0)["episode_J"])
 
 
 def parse_chunks(spec: str) -> list[int]:
@@ -131,10 +139,9 @@ def load_labels(labels: Path, chunks: list[int] | None) -> dict:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-def load_run(state: Path) -> tuple[dict, np.ndarray]:
-    """(labelled states, the warm start's per-episode validation J) of a distil run."""
-    st = torch.load(state, weights_only=False)
-    return st["data"], np.asarray(st["warm_J"])
+def load_run(state: Path) -> dict:
+    """The labelled states of a distil run."""
+    return torch.load(state, weights_only=False)["data"]
 
 
 def beyond(data, z: float) -> np.ndarray:
@@ -215,7 +222,7 @@ def decision_noise(data) -> dict:
 
 def run_noise(a) -> int:
     if a.run is not None:
-        data, _ = load_run(a.run)
+        data = load_run(a.run)
     else:
         data = load_labels(a.labels, None if a.chunks is None else parse_chunks(a.chunks))
     if a.slots is not None:
@@ -344,23 +351,67 @@ def train_rows(n: int, episodes: int, hold_out: int):
     return np.flatnonzero(ep < episodes - hold_out), np.flatnonzero(ep >= episodes - hold_out)
 
 
+def judges_of(spec: str) -> list[str]:
+    judges = spec.split(",")
+    if not judges or set(judges) - set(JUDGES):
+        raise SystemExit(f"--judge: a comma-separated list of {', '.join(JUDGES)}, not "
+                         f"{spec!r}")
+    return judges
+
+
+def paired_line(J, warm_J, name: str) -> tuple[dict, str]:
+    """The figures of J (per episode) paired with the warm start's, and their line."""
+    d = J - warm_J
+    return ({f"{name}_J": float(J.mean()), f"{name}_paired": float(d.mean()),
+             f"{name}_paired_se": _se(d)},
+            f" {name} {J.mean():.2f} paired {d.mean():+.2f} ± {_se(d):.2f}")
+
+
+def run_judge(a) -> int:
+    torch.set_num_threads(1)
+    judges = judges_of(a.judge)
+    warm, sc, algo, _ = warm_start(a.model, a.control)
+    st = torch.load(a.run, weights_only=False)
+    warm_J = {j: judge(warm, sc, algo, j, a.judge_episodes) for j in judges}
+    print("warm start J " + ", ".join(f"{warm_J[j].mean():.2f} ({j})" for j in judges))
+    rows = []
+    for name, state in ((f"iteration {st['iteration']} (last)", st["actor"]),
+                        (f"iteration {st['best'][2]} (kept)", st["best"][1])):
+        net = copy.deepcopy(warm)
+        net.load_state_dict(state)
+        net.eval()
+        row, msg = {"actor": name}, name + ":"
+        for j in judges:
+            fig, line = paired_line(judge(net, sc, algo, j, a.judge_episodes), warm_J[j], j)
+            row.update(fig)
+            msg += line
+        rows.append(row)
+        print(msg, flush=True)
+    if a.out is not None:
+        a.out.write_text(json.dumps({"command": "python -m training.refit "
+                                     + " ".join(sys.argv[1:]), "results": rows},
+                                    indent=1) + "\n")
+    return 0
+
+
 def run_fit(a) -> int:
     torch.set_num_threads(1)
     torch.manual_seed(a.seed)
     steps = sorted({int(s) for s in a.steps.split(",")})
     actor, sc, algo, cfg = warm_start(a.model)
+    judges = judges_of(a.judge)
     if a.run is not None:
-        data, warm_J = load_run(a.run)
+        data = load_run(a.run)
     else:
         data = load_labels(a.labels, None if a.chunks is None else parse_chunks(a.chunks))
-        warm_J = validate(actor, sc, algo, a.val_episodes)
+    warm_J = {j: judge(actor, sc, algo, j, a.judge_episodes) for j in judges}
     if a.slots is not None:
         data = {k: v[:a.slots] for k, v in data.items()}
     ctx = Context(sc, algo, cfg, data)
     rows, held = train_rows(len(data["x_hat"]), a.episodes, a.hold_out)
     D_t = label(data, a.min_z)[0]
-    print(f"{len(data['x_hat'])} labelled slots, warm start validation J {warm_J.mean():.2f}",
-          flush=True)
+    print(f"{len(data['x_hat'])} labelled slots, warm start J "
+          + ", ".join(f"{warm_J[j].mean():.2f} ({j})" for j in judges), flush=True)
     results = []
 
     def checkpoint(step, net, losses):
@@ -370,11 +421,12 @@ def run_fit(a) -> int:
             net.train()
 
     def assess(net, step, losses):
-        J = validate(net, sc, algo, a.val_episodes)
-        d = J - warm_J
-        r = {"steps": step, "val_J": float(J.mean()), "paired": float(d.mean()),
-             "paired_se": _se(d), "loss": float(np.mean(losses[-100:])) if losses else None}
-        msg = f"steps {step}: val {r['val_J']:.2f} paired {r['paired']:+.2f} ± {r['paired_se']:.2f}"
+        r = {"steps": step, "loss": float(np.mean(losses[-100:])) if losses else None}
+        msg = f"steps {step}:"
+        for j in judges:
+            fig, line = paired_line(judge(net, sc, algo, j, a.judge_episodes), warm_J[j], j)
+            r.update(fig)
+            msg += line
         if len(held):
             fitted = rows if rows is not None else np.arange(len(data["x_hat"]))
             for part, where in (("fitted", fitted), ("held_out", held)):
@@ -402,7 +454,8 @@ def run_fit(a) -> int:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps({"command": "python -m training.refit "
                                      + " ".join(sys.argv[1:]), "target": a.target,
-                                     "warm_J": float(warm_J.mean()), "results": results},
+                                     "warm_J": {j: float(v.mean()) for j, v in warm_J.items()},
+                                     "results": results},
                                     indent=1) + "\n")
     return 0
 
@@ -412,8 +465,7 @@ def run_fit(a) -> int:
 
 def labelled_data_args(p, needs_model: bool) -> None:
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--run", type=Path, help="a distillation run's DIR/state.pt (its labels "
-                     "and the warm start's per-episode validation J)")
+    src.add_argument("--run", type=Path, help="a distillation run's DIR/state.pt (its labels)")
     src.add_argument("--labels", type=Path, help="a directory of label chunks "
                      "(python -m training.refit labels)")
     p.add_argument("--chunks", help="with --labels: the chunks FIRST:COUNT[,FIRST:COUNT…] "
@@ -422,6 +474,16 @@ def labelled_data_args(p, needs_model: bool) -> None:
     if needs_model:
         p.add_argument("--model", required=True, help="the warm start (a trained actor's "
                        "ONNX), the one the labels were made around")
+
+
+def judge_args(p) -> None:
+    p.add_argument("--judge", default="fresh",
+                   help="comma-separated episode sets to judge on, each paired with the "
+                        "warm start: fresh (1,000 held-out episodes used by no training) "
+                        "and val (the 100 validation episodes the warm start was kept on, "
+                        "which favour it)")
+    p.add_argument("--judge-episodes", type=int,
+                   help="judge on only the first this many episodes of each set")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -452,7 +514,14 @@ def parser() -> argparse.ArgumentParser:
     noi = sub.add_parser("noise", help="the labels' differences against their noise")
     labelled_data_args(noi, needs_model=False)
     noi.add_argument("--out", type=Path, help="also write the figures to this JSON file")
-    f = sub.add_parser("fit", help="fit the warm start to stored labels, validating it")
+    jud = sub.add_parser("judge", help="judge a distillation run's actors")
+    jud.add_argument("--model", required=True, help="the run's warm start (its --model)")
+    jud.add_argument("--run", required=True, type=Path, help="the run's DIR/state.pt")
+    jud.add_argument("--control", default="follow", choices=("turns", "follow"),
+                     help="the run's control output (its --control: keep is turns)")
+    judge_args(jud)
+    jud.add_argument("--out", type=Path, help="write the judgements to this JSON file")
+    f = sub.add_parser("fit", help="fit the warm start to stored labels, judging it")
     labelled_data_args(f, needs_model=True)
     f.add_argument("--target", required=True, choices=TARGETS,
                    help="what is fitted (module docstring)")
@@ -466,7 +535,7 @@ def parser() -> argparse.ArgumentParser:
     f.add_argument("--margin", type=float, default=0.05,
                    help="hinge, mistakes: the margin δ on every pair outside the label")
     f.add_argument("--steps", default="150,400,1000",
-                   help="comma-separated Adam step counts to validate after (0: the warm "
+                   help="comma-separated Adam step counts to judge after (0: the warm "
                         "start itself)")
     f.add_argument("--lr", type=float, default=1e-4, help="Adam's learning rate")
     f.add_argument("--batch", type=int, default=256, help="slots per Adam step")
@@ -476,17 +545,16 @@ def parser() -> argparse.ArgumentParser:
     f.add_argument("--hold-out", type=int, default=0,
                    help="fit only the first EPISODES - HOLD_OUT episodes and report the "
                         "device sets' agreement with the label on both parts")
-    f.add_argument("--val-episodes", type=int, default=100,
-                   help="validate on the first this many validation episodes (with --run "
-                        "the run's own 100: keep 100)")
-    f.add_argument("--out", type=Path, help="write the validations to this JSON file")
+    judge_args(f)
+    f.add_argument("--out", type=Path, help="write the judgements to this JSON file")
     return ap
 
 
 def main(argv=None) -> int:
     a = parser().parse_args(argv)
     torch.set_num_threads(1)
-    return {"labels": run_labels, "noise": run_noise, "fit": run_fit}[a.command](a)
+    return {"labels": run_labels, "noise": run_noise, "judge": run_judge,
+            "fit": run_fit}[a.command](a)
 
 
 if __name__ == "__main__":
