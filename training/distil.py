@@ -43,8 +43,9 @@ used by no training (ids from ``JUDGE_EPISODE0``); ``val``, the 100 validation e
 training (ids from ``VAL_EPISODE0``), on which the warm start was kept as the best of its
 run and so is ahead of any other actor by that selection alone. The iteration with the
 lowest mean paired difference (the warm start's is 0) is exported and evaluated on the
-SPEC §2 EVAL episodes, paired with the expert's base and the warm start. Writes DIR/actor.onnx, DIR/distil.json and DIR/distil.log; DIR/state.pt
-after each iteration (``--resume`` continues from it).
+SPEC §2 EVAL episodes, paired with the expert's base and the warm start. Writes
+DIR/actor.onnx, DIR/distil.json and DIR/distil.log; DIR/state.pt after each iteration
+(``--resume`` continues from it, on the same ``--judge``).
 """
 
 from __future__ import annotations
