@@ -367,30 +367,53 @@ def paired_line(J, warm_J, name: str) -> tuple[dict, str]:
             f" {name} {J.mean():.2f} paired {d.mean():+.2f} ± {_se(d):.2f}")
 
 
+class Judges:
+    """The ``--judge`` episode sets and the warm start's per-episode J on each."""
+
+    def __init__(self, a, warm, sc, algo):
+        self.names, self.episodes = judges_of(a.judge), a.judge_episodes
+        self.sc, self.algo = sc, algo
+        self.warm_J = {j: judge(warm, sc, algo, j, self.episodes) for j in self.names}
+
+    def warm_line(self) -> str:
+        return "warm start J " + ", ".join(f"{self.warm_J[j].mean():.2f} ({j})"
+                                           for j in self.names)
+
+    def pair(self, net) -> tuple[dict, str]:
+        """``net`` judged on each set, paired with the warm start: (figures, their line)."""
+        row, msg = {}, ""
+        for j in self.names:
+            fig, line = paired_line(judge(net, self.sc, self.algo, j, self.episodes),
+                                    self.warm_J[j], j)
+            row.update(fig)
+            msg += line
+        return row, msg
+
+
+def write_report(a, payload: dict) -> None:
+    """``payload`` and the command that made it, as JSON to ``--out`` (if given)."""
+    if a.out is not None:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps({"command": "python -m training.refit "
+                                     + " ".join(sys.argv[1:]), **payload}, indent=1) + "\n")
+
+
 def run_judge(a) -> int:
     torch.set_num_threads(1)
-    judges = judges_of(a.judge)
     warm, sc, algo, _ = warm_start(a.model, a.control)
     st = torch.load(a.run, weights_only=False)
-    warm_J = {j: judge(warm, sc, algo, j, a.judge_episodes) for j in judges}
-    print("warm start J " + ", ".join(f"{warm_J[j].mean():.2f} ({j})" for j in judges))
+    judges = Judges(a, warm, sc, algo)
+    print(judges.warm_line())
     rows = []
     for name, state in ((f"iteration {st['iteration']} (last)", st["actor"]),
                         (f"iteration {st['best'][2]} (kept)", st["best"][1])):
         net = copy.deepcopy(warm)
         net.load_state_dict(state)
         net.eval()
-        row, msg = {"actor": name}, name + ":"
-        for j in judges:
-            fig, line = paired_line(judge(net, sc, algo, j, a.judge_episodes), warm_J[j], j)
-            row.update(fig)
-            msg += line
-        rows.append(row)
-        print(msg, flush=True)
-    if a.out is not None:
-        a.out.write_text(json.dumps({"command": "python -m training.refit "
-                                     + " ".join(sys.argv[1:]), "results": rows},
-                                    indent=1) + "\n")
+        fig, line = judges.pair(net)
+        rows.append({"actor": name, **fig})
+        print(name + ":" + line, flush=True)
+    write_report(a, {"results": rows})
     return 0
 
 
@@ -399,19 +422,18 @@ def run_fit(a) -> int:
     torch.manual_seed(a.seed)
     steps = sorted({int(s) for s in a.steps.split(",")})
     actor, sc, algo, cfg = warm_start(a.model)
-    judges = judges_of(a.judge)
+    judges_of(a.judge)  # refused before the labels are read
     if a.run is not None:
         data = load_run(a.run)
     else:
         data = load_labels(a.labels, None if a.chunks is None else parse_chunks(a.chunks))
-    warm_J = {j: judge(actor, sc, algo, j, a.judge_episodes) for j in judges}
+    judges = Judges(a, actor, sc, algo)
     if a.slots is not None:
         data = {k: v[:a.slots] for k, v in data.items()}
     ctx = Context(sc, algo, cfg, data)
     rows, held = train_rows(len(data["x_hat"]), a.episodes, a.hold_out)
     D_t = label(data, a.min_z)[0]
-    print(f"{len(data['x_hat'])} labelled slots, warm start J "
-          + ", ".join(f"{warm_J[j].mean():.2f} ({j})" for j in judges), flush=True)
+    print(f"{len(data['x_hat'])} labelled slots, {judges.warm_line()}", flush=True)
     results = []
 
     def checkpoint(step, net, losses):
@@ -421,12 +443,9 @@ def run_fit(a) -> int:
             net.train()
 
     def assess(net, step, losses):
-        r = {"steps": step, "loss": float(np.mean(losses[-100:])) if losses else None}
-        msg = f"steps {step}:"
-        for j in judges:
-            fig, line = paired_line(judge(net, sc, algo, j, a.judge_episodes), warm_J[j], j)
-            r.update(fig)
-            msg += line
+        fig, line = judges.pair(net)
+        r = {"steps": step, "loss": float(np.mean(losses[-100:])) if losses else None, **fig}
+        msg = f"steps {step}:{line}"
         if len(held):
             fitted = rows if rows is not None else np.arange(len(data["x_hat"]))
             for part, where in (("fitted", fitted), ("held_out", held)):
@@ -441,7 +460,7 @@ def run_fit(a) -> int:
     fitting = copy.deepcopy(actor)
     checkpoint(0, fitting, [])
     if max(steps) == 0:
-        pass
+        pass  # the warm start itself
     elif a.target in ("pairs", "bce", "ctrl"):
         fit(fitting, data, ctx.gains.subset_gain, sc, max(steps), a.lr, a.batch, a.seed,
             "pairs", a.min_z, com_weight=float(a.target != "ctrl"),
@@ -450,13 +469,9 @@ def run_fit(a) -> int:
         make = proximal_loss if a.target == "proximal" else hinge_loss
         adam_steps(fitting, data, make(fitting, data, ctx, a), max(steps), a.lr, a.batch,
                    a.seed, rows, checkpoint)
-    if a.out is not None:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps({"command": "python -m training.refit "
-                                     + " ".join(sys.argv[1:]), "target": a.target,
-                                     "warm_J": {j: float(v.mean()) for j, v in warm_J.items()},
-                                     "results": results},
-                                    indent=1) + "\n")
+    write_report(a, {"target": a.target,
+                     "warm_J": {j: float(v.mean()) for j, v in judges.warm_J.items()},
+                     "results": results})
     return 0
 
 
