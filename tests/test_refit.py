@@ -122,3 +122,15 @@ def test_judging_a_run_whose_actors_are_the_warm_start_gives_zero(tmp_path):
     rows = json.loads(out.read_text())["results"]
     assert [r["actor"] for r in rows] == ["iteration 2 (last)", "iteration 0 (kept)"]
     assert all(r[f"{j}_paired"] == 0.0 for r in rows for j in ("fresh", "val"))
+
+
+def test_a_report_records_its_own_command_and_too_few_episodes_are_refused(labels, tmp_path,
+                                                                            capsys):
+    out = tmp_path / "cmd.json"
+    args = ["fit", "--model", MODEL, "--labels", str(labels), "--out", str(out),
+            "--target", "proximal", "--steps", "0", "--judge-episodes", "2"]
+    assert refit.main(args) == 0
+    assert json.loads(out.read_text())["command"] == "python -m training.refit " + " ".join(args)
+    with pytest.raises(SystemExit) as e:
+        refit.main(args[:-1] + ["0"])
+    assert e.value.code == 2 and "at least 1, not 0" in capsys.readouterr().err

@@ -395,7 +395,7 @@ def write_report(a, payload: dict) -> None:
     if a.out is not None:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps({"command": "python -m training.refit "
-                                     + " ".join(sys.argv[1:]), **payload}, indent=1) + "\n")
+                                     + " ".join(a.argv), **payload}, indent=1) + "\n")
 
 
 def run_judge(a) -> int:
@@ -491,13 +491,20 @@ def labelled_data_args(p, needs_model: bool) -> None:
                        "ONNX), the one the labels were made around")
 
 
+def at_least_one(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"at least 1, not {n}")
+    return n
+
+
 def judge_args(p) -> None:
     p.add_argument("--judge", default="fresh",
                    help="comma-separated episode sets to judge on, each paired with the "
                         "warm start: fresh (1,000 held-out episodes used by no training) "
                         "and val (the 100 validation episodes the warm start was kept on, "
                         "which favour it)")
-    p.add_argument("--judge-episodes", type=int,
+    p.add_argument("--judge-episodes", type=at_least_one,
                    help="judge on only the first this many episodes of each set")
 
 
@@ -567,6 +574,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     a = parser().parse_args(argv)
+    a.argv = sys.argv[1:] if argv is None else list(argv)  # the command its reports record
     torch.set_num_threads(1)
     return {"labels": run_labels, "noise": run_noise, "judge": run_judge,
             "fit": run_fit}[a.command](a)
