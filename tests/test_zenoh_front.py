@@ -429,8 +429,15 @@ def test_a_flood_of_one_plants_keys_costs_the_other_plants_nothing(caplog):
             calm_slots += 1
         flooder.join()
         assert peak[0] <= svc.settings.zenoh.queue_size and peak[1] <= share, peak
-        end = time.monotonic() + 30  # the flood drained (a liveness bound)
-        while front._inbox and time.monotonic() < end:
+        # the flood drained (a liveness bound): nothing queued and no message refused for
+        # 0.5 s; an empty inbox alone can be a gap before the last of the flood arrives
+        end, last, quiet_since = time.monotonic() + 30, None, time.monotonic()
+        while time.monotonic() < end:
+            now = dropped("default")
+            if front._inbox or now != last:
+                last, quiet_since = now, time.monotonic()
+            elif time.monotonic() - quiet_since >= 0.5:
+                break
             time.sleep(0.05)
         calm_drops, after = dropped("calm"), dropped("default")
         assert all(v == 0 for v in calm_drops.values()), calm_drops
